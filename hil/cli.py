@@ -227,6 +227,8 @@ def _parser() -> argparse.ArgumentParser:
     add_can_parser(sub)
     from .vm_cli import add_parser as add_vm_parser
     add_vm_parser(sub)
+    from .sweep_cli import add_parser as add_sweep_parser
+    add_sweep_parser(sub)
 
     p = sub.add_parser("report", help="write PNG plots of a run directory")
     p.add_argument("run_dir")

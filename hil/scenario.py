@@ -24,7 +24,10 @@ from plant.sensors import SensorConfig, SensorConfigError
 from plant.vehicle import Vehicle, VehicleError, load_vehicle
 
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_scenarios", "resolve_path",
-           "parse_overrides", "DEFAULTS"]
+           "parse_overrides", "DEFAULTS", "COMMAND_PATHS"]
+
+
+COMMAND_PATHS = ("direct", "driver")
 
 
 class ScenarioError(ValueError):
@@ -32,7 +35,10 @@ class ScenarioError(ValueError):
 
 
 DEFAULTS: dict[str, dict[str, Any]] = {
-    "run": {"name": "run", "duration": 0.0, "seed": 1, "output": "runs", "plant_rate": 10.0},
+    "run": {"name": "run", "duration": 0.0, "seed": 1, "output": "runs", "plant_rate": 10.0,
+            # hil sim: "direct" (controller -> actuator dynamics) or "driver" (through the CAN
+            # driver's pure core and the emulated devices, rig.driver/jitter/devices apply)
+            "command_path": "direct"},
     "vehicle": {"name": "remus100"},
     "reference": {"type": "figure8"},
     "controller": {
@@ -84,6 +90,7 @@ class Scenario:
     # (t, Scenario in force from t on), sorted by t
     schedule: tuple[tuple[float, "Scenario"], ...] = ()
     rig: Any = None  # hil.node.RigConfig
+    command_path: str = "direct"  # hil sim: COMMAND_PATHS
 
     @property
     def substeps(self) -> int:
@@ -217,6 +224,9 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ScenarioError(f"run.seed must be an integer >= 0, got {seed!r}")
     plant_rate = _num(run, "plant_rate", "run", positive=True)
+    if run["command_path"] not in COMMAND_PATHS:
+        raise ScenarioError(f"run.command_path must be one of {', '.join(COMMAND_PATHS)}, "
+                            f"got {run['command_path']!r}")
     veh = load_vehicle(cfg["vehicle"]["name"])
     try:
         ref = path_from_config(dict(cfg["reference"]))
@@ -284,5 +294,5 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
     return Scenario(
         rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref, controller=cp,
         actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,
-        output=str(run["output"]), plant_rate=plant_rate,
+        output=str(run["output"]), plant_rate=plant_rate, command_path=run["command_path"],
         initial_offset=tuple(float(v) for v in off), inertia_true=true)

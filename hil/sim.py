@@ -3,6 +3,21 @@
 Deterministic: the same scenario and seed give the same numbers. The controller runs at its
 period L; the plant integrates with classical RK4 at ``run.plant_rate`` with the actuator
 dynamics solved exactly inside each step (plant/actuators.py).
+
+Two command paths (``run.command_path``):
+
+- ``direct`` (default): the controller's command drives the actuator dynamics at once.
+- ``driver``: the command goes through the CAN driver's pure core and the emulated devices,
+  the same objects and settings as the rig's driver and devices nodes
+  (:class:`drivers.driver.ActuatorDriver` built by :func:`hil.node_driver.driver_config`, with
+  ``rig.driver`` and ``rig.jitter``; :class:`drivers.devices.DeviceBank` built by
+  :func:`hil.node_devices.device_config`, with ``rig.devices``), frames passed in memory:
+  command -> ``poll`` -> frames -> ``DeviceBank.on_frame`` at their release time; each step
+  the devices' status frames go back to ``ActuatorDriver.on_frame``, and the controller's
+  anti-windup gets what the driver put on the wire, as in the rig. Time is simulated: a
+  plant RK4 step is split at every driver deadline inside it (a jitter release, a watchdog
+  neutral frame), so each frame acts from its exact release time, and the plant sees the
+  devices' physical outputs (``DeviceBank.actuators``), solved exactly between events.
 """
 
 from __future__ import annotations
@@ -16,6 +31,8 @@ import numpy as np
 
 from controller.reference import Desired
 from controller.tde import Command, Diagnostics, initial_memory, step
+from drivers.devices import DeviceBank
+from drivers.driver import ActuatorDriver
 from plant.actuators import Actuators, actuators_at
 from plant.dynamics import STATE_NAMES, make_derivatives, rk4_step
 from plant.sensors import Measurement, Sensors
@@ -23,7 +40,7 @@ from plant.sensors import Measurement, Sensors
 from .metrics import summarize
 from .scenario import Scenario
 
-__all__ = ["SimResult", "run", "initial_state", "COLUMNS"]
+__all__ = ["SimResult", "run", "initial_state", "COLUMNS", "DRIVER_COLUMNS"]
 
 DIVERGED_ERROR = 50.0  # m: a run whose tracking error exceeds this is stopped as diverged
 
@@ -32,6 +49,10 @@ _DES = tuple(f"ref_{k}" for k in Desired._fields[1:])
 _CMD = tuple(f"cmd_{k}" for k in Command._fields)
 _ACT = tuple(f"act_{k}" for k in Actuators._fields)
 COLUMNS = ("t",) + STATE_NAMES + _MEAS + _DES + _CMD + tuple(Diagnostics._fields) + _ACT
+# driver path only: what the driver put on the wire for this step's command (rpm, rad), whether
+# it accepted it, and its state (drivers.codec.DriverState value) after the step's poll
+DRIVER_COLUMNS = ("wire_n", "wire_delta_s", "wire_delta_r", "drv_accepted", "drv_state")
+_SPLIT_EPS = 1e-9  # s: a driver deadline this close to a step boundary is handled on it
 
 
 @dataclass
@@ -81,6 +102,9 @@ def initial_state(scn: Scenario, des: Desired) -> tuple[tuple[float, ...], Actua
 
 
 def run(scn: Scenario) -> SimResult:
+    """Fly ``scn`` on its ``command_path``; see the module docstring."""
+    if scn.command_path == "driver":
+        return _run_driver(scn)
     cp = scn.controller
     L = cp.period
     K = int(math.floor(scn.duration / L + 1e-9)) + 1  # samples t = 0, L, ..., duration
@@ -126,11 +150,106 @@ def run(scn: Scenario) -> SimResult:
             diverged, reason = True, f"plant state not finite after t = {t:.1f} s"
             break
     wall = time.perf_counter() - t0
+    return _result(scn, rows, COLUMNS, diverged, reason, sensors, wall)
+
+
+def _result(scn: Scenario, rows: list, names: tuple[str, ...], diverged: bool, reason: str,
+            sensors: Sensors, wall: float, extra: dict[str, Any] | None = None) -> SimResult:
     arr = np.array(rows, dtype=float)
-    cols = {name: arr[:, i] for i, name in enumerate(COLUMNS)}
+    cols = {name: arr[:, i] for i, name in enumerate(names)}
     summary = summarize(scn, cols, diverged=diverged, reason=reason,
                         sensor_events={"dvl_dropouts": sensors.dvl_dropouts,
                                        "dvl_glitches": sensors.dvl_glitches})
+    summary["command_path"] = scn.command_path
+    if extra:
+        summary.update(extra)
     summary["timing"] = {"wall_time_s": wall,
                          "real_time_factor": (cols["t"][-1] / wall) if wall > 0 else None}
     return SimResult(scn, cols, summary, wall)
+
+
+def _run_driver(scn: Scenario) -> SimResult:
+    """The ``driver`` command path (module docstring): the rig's driver and devices cores in
+    simulated time, the plant integrated piecewise between their events."""
+    from .node_devices import device_config
+    from .node_driver import driver_config
+
+    cp = scn.controller
+    L = cp.period
+    K = int(math.floor(scn.duration / L + 1e-9)) + 1
+    ts = np.arange(K) * L
+    darr = scn.reference.desired_array(ts)
+    refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
+    f = make_derivatives(scn.vehicle)
+    sub = scn.substeps
+    h = L / sub
+    cur = scn.current
+    sensors = Sensors(scn.sensors, scn.seed, L)
+    s, act0 = initial_state(scn, refs[0])
+    mem = initial_memory(cp, n0=act0.n, delta_s0=act0.delta_s, delta_r0=act0.delta_r)
+    dcfg, jit = driver_config(scn)
+    drv = ActuatorDriver(dcfg, jitter=jit, initial=tuple(act0))
+    bank = DeviceBank(device_config(scn), seed=scn.seed, t0=0.0, initial=act0)
+    deliver = bank.on_frame
+    to_driver = drv.on_frame
+    bank_at = bank.actuators
+
+    def poll(t: float) -> None:
+        for fr in drv.poll(t):
+            deliver(t, fr.arbitration_id, fr.data)
+
+    def integrate(s: tuple[float, ...], a: float, b: float) -> tuple[float, ...]:
+        s = rk4_step(f, s, bank_at(a), bank_at(0.5 * (a + b)), bank_at(b), cur, b - a)
+        bank.advance(b)
+        return s
+
+    rows = []
+    schedule = list(scn.schedule)
+    diverged = False
+    reason = ""
+    applied: Command | None = None
+    t0 = time.perf_counter()
+    for k in range(K):
+        t = k * L
+        while schedule and schedule[0][0] <= t + 1e-9:
+            nxt = schedule[0][1]
+            cp, cur = nxt.controller, nxt.current
+            new_cfg, _ = driver_config(nxt)
+            drv.set_limits(thruster=new_cfg.thruster, fins=new_cfg.fins)
+            schedule.pop(0)
+        # the devices' status frames of the step that ended at t (the rig's lockstep order)
+        for fid, data in bank.poll(t):
+            to_driver(t, fid, data)
+        ref = refs[k]
+        meas = sensors.measure(t, s, cur)
+        cmd, diag, mem = step(meas, ref, cp, mem, applied)
+        res = drv.command(t, cmd.n, cmd.delta_s, cmd.delta_r, seq=k)
+        applied = Command(res.n, res.delta_s, res.delta_r) if res.accepted else None
+        poll(t)
+        rows.append((t, *s, *meas[1:], *ref[1:], *cmd, *diag, *bank_at(t),
+                     res.n, res.delta_s, res.delta_r, float(res.accepted), float(drv.state)))
+        ex, ey, ez = ref.x - s[0], ref.y - s[1], ref.z - s[2]
+        if not (ex * ex + ey * ey + ez * ez < DIVERGED_ERROR ** 2):
+            diverged, reason = True, f"tracking error above {DIVERGED_ERROR} m at t = {t:.1f} s"
+            break
+        if k == K - 1:
+            break
+        for j in range(sub):
+            a = t + j * h
+            b = (k + 1) * L if j == sub - 1 else t + (j + 1) * h
+            d = drv.next_deadline()
+            while d < b - _SPLIT_EPS:  # a frame release (or neutral frame) inside the step
+                if d > a + _SPLIT_EPS:
+                    s = integrate(s, a, d)
+                    a = d
+                poll(a)
+                d = drv.next_deadline()
+            s = integrate(s, a, b)
+        if not math.isfinite(s[0] + s[1] + s[2] + s[6]):
+            diverged, reason = True, f"plant state not finite after t = {t:.1f} s"
+            break
+    wall = time.perf_counter() - t0
+    extra = {"driver": {"state": drv.state_name, "counters": dict(drv.counters),
+                        "jitter": drv.jitter_stats.as_dict()},
+             "devices": {"counters": dict(bank.counters)}}
+    return _result(scn, rows, COLUMNS + DRIVER_COLUMNS, diverged, reason, sensors, wall, extra)
