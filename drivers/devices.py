@@ -34,6 +34,14 @@ Fault modes (:data:`FAULT_MODES`, per device, in the config or by :meth:`DeviceB
   at ``derate_temp`` the ESC scales its setpoint by ``derate_fraction`` and sets
   ``Fault_Overtemp``, at ``cutoff_temp`` it cuts to 0 rpm;
 - ``bus_silence``: the device neither accepts commands nor replies (its watchdog still runs).
+
+Protocols (``protocol=``, :mod:`drivers.protocol`): the devices speak what the profile says —
+the rig's DBC by default, DroneCAN (an ESC node and a servo node, each with its NodeStatus),
+or VESC for the ESC — with the same dynamics and fault modes. ``corrupt`` breaks what the
+protocol can check: the DBC's CRC-8 or counter, DroneCAN's transfer CRC or transfer id; VESC
+frames carry neither, so a corrupted VESC status is sent truncated (a length the driver
+rejects). Status frames of one poll go out housekeeping first (DroneCAN NodeStatus), then
+each device's status, the message the driver waits for last.
 """
 
 from __future__ import annotations
@@ -45,16 +53,9 @@ from dataclasses import dataclass, field, fields
 from types import MappingProxyType
 from typing import Any, Mapping, NamedTuple
 
-from drivers.codec import (
-    FrameDecoder,
-    FrameEncoder,
-    fin_command_name,
-    fin_status_name,
-    load_database,
-    mix_fins,
-    unmix_fins,
-)
+from drivers.codec import fin_status_name, mix_fins, unmix_fins
 from drivers.limits import table_kwargs
+from drivers.protocol import Profile, ProtocolConfigError, WireFrame, make_profile
 from plant.actuators import ActuatorParams, Actuators, lag_rate
 
 __all__ = [
@@ -256,11 +257,12 @@ class BankSnapshot(NamedTuple):
 
 
 class _Device:
-    __slots__ = ("name", "status_name", "period", "boot", "slot", "next_status", "setpoint",
-                 "wd_at", "expired", "fault", "last_good_counter")
+    __slots__ = ("name", "idx", "status_name", "period", "boot", "slot", "next_status",
+                 "setpoint", "wd_at", "expired", "fault")
 
     def __init__(self, name: str, status_name: str, period: float) -> None:
         self.name = name
+        self.idx = DEVICES.index(name)
         self.status_name = status_name
         self.period = period
         self.boot = 0.0
@@ -270,7 +272,6 @@ class _Device:
         self.wd_at = math.inf  # time the watchdog expires
         self.expired = False
         self.fault = FaultSpec()
-        self.last_good_counter: int | None = None
 
 
 class _Esc(_Device):
@@ -301,18 +302,25 @@ class DeviceBank:
     """
 
     def __init__(self, config: DeviceConfig | None = None, seed: int = 0,
-                 t0: float | None = None, initial: Actuators | None = None) -> None:
+                 t0: float | None = None, initial: Actuators | None = None,
+                 protocol: Profile | Mapping[str, Any] | str | None = None) -> None:
         """``initial``: the physical actuator positions at boot (default at rest), held as the
-        setpoint until the first command."""
+        setpoint until the first command. ``protocol``: what the devices speak (a
+        :class:`drivers.protocol.Profile`, a ``protocol`` table, a name; None = the DBC)."""
         if config is None:
             config = DeviceConfig()
         if not isinstance(config, DeviceConfig):
             raise DeviceConfigError(f"config must be a DeviceConfig, got {config!r}")
         self._cfg = config
         self._rng = random.Random(seed)
-        self._enc = FrameEncoder()
-        self._dec = FrameDecoder(self._enc.database)
-        db = load_database()
+        try:
+            self._profile = make_profile(protocol)
+            self._codecs = self._profile.device_codecs()
+        except ProtocolConfigError as e:
+            raise DeviceConfigError(str(e)) from None
+        self._by_dev = [next(k for k in self._codecs if i in k.devices) for i in range(5)]
+        self._fallback = next((k for k in self._codecs if k.name == "dbc"), None)
+        self._mark = self._by_dev[1]  # the fins' protocol carries the step mark (heartbeat)
         self._esc = _Esc(config.esc_status_period, config.ambient_temp)
         self._fins = tuple(_Fin(i, config.fin_status_period) for i in (1, 2, 3, 4))
         self._devices: tuple[_Device, ...] = (self._esc, *self._fins)
@@ -321,15 +329,12 @@ class DeviceBank:
             for fin, a in zip(self._fins, mix_fins(initial.delta_s, initial.delta_r)):
                 fin.angle = fin.setpoint = float(a)
         self._by_name = {d.name: d for d in self._devices}
-        self._cmd_ids = {db.get_message_by_name("ESC_Command").frame_id: self._esc}
-        for f in self._fins:
-            self._cmd_ids[db.get_message_by_name(fin_command_name(f.index)).frame_id] = f
-        self._cmd_names = {"ESC_Command": self._esc}
-        self._cmd_names.update({fin_command_name(f.index): f for f in self._fins})
-        self._late: list[tuple[float, int, str, int, bytes]] = []  # (release, seq, dev, id, data)
+        self._late: list[tuple[float, int, str, list[WireFrame]]] = []  # (release, seq, dev, frames)
         self._late_seq = 0
         self._t: float | None = None
         names = ["rx.heartbeat", "rx.ignored"]
+        if self._fallback is None:
+            names.append("rx.foreign")
         for d in DEVICES:
             names += [f"rx.{d}.commands", f"rx.{d}.silenced", f"status.{d}.sent",
                       f"status.{d}.suppressed", f"status.{d}.corrupted",
@@ -354,9 +359,20 @@ class DeviceBank:
     def counters(self) -> dict[str, int]:
         """Counters (live dict; the command decoder's entries refreshed on access)."""
         c = self._c
-        for k, v in self._dec.counters.items():
-            c[f"rx.{k}"] = v
+        for codec in self._codecs:
+            for k, v in codec.rx_counters().items():
+                c[f"rx.{k}"] = v
         return c
+
+    @property
+    def profile(self) -> Profile:
+        return self._profile
+
+    def is_step_mark(self, arbitration_id: int, data: bytes,
+                     is_extended_id: bool = False) -> bool:
+        """The frame is the driver's heartbeat in the fins' protocol (the lockstep shell's
+        end-of-step mark). Pure classification: nothing is decoded or counted."""
+        return self._mark.is_step_mark(arbitration_id, data, bool(is_extended_id))
 
     def set_fault(self, device: str, mode: str = "none", *, t: float | None = None,
                   **params: Any) -> None:
@@ -505,46 +521,68 @@ class DeviceBank:
 
     def on_frame(self, t: float, arbitration_id: int, data: bytes,
                  is_extended_id: bool = False) -> str | None:
-        """A frame heard at time ``t`` (s). Returns the device that accepted it as a command,
-        else None (rejected frames are counted by the decoder, see :attr:`counters`)."""
+        """A frame heard at time ``t`` (s). Returns the device that accepted it as a command
+        (the first one, for a DroneCAN ArrayCommand that sets several), else None (rejected
+        frames are counted by the protocol's decoder, see :attr:`counters`)."""
         self.advance(t)
         t = self._t  # type: ignore[assignment]
         c = self._c
-        try:
-            dev = None if is_extended_id else self._cmd_ids.get(arbitration_id)
-        except TypeError:  # unhashable id: the decoder counts it as unknown
-            dev = None
-        if dev is not None and dev.fault.mode == "bus_silence":
-            c[f"rx.{dev.name}.silenced"] += 1
-            return None
-        d = self._dec.decode(arbitration_id, data, t, is_extended_id)
-        if d is None:
-            return None
-        dev = self._cmd_names.get(d.name)
-        if dev is None:
-            c["rx.heartbeat" if d.name == "Driver_Heartbeat" else "rx.ignored"] += 1
-            return None
-        sig = d.signals
-        if not sig["Enable"]:
-            dev.setpoint = 0.0
+        ext = bool(is_extended_id)
+        for codec in self._codecs:
+            if codec.claims(arbitration_id, ext):
+                break
         else:
-            dev.setpoint = sig["RPM_Setpoint"] if dev is self._esc else sig["Angle"]
-        dev.expired = False
-        dev.wd_at = t + self._cfg.watchdog_timeout
-        c[f"rx.{dev.name}.commands"] += 1
-        return dev.name
+            codec = self._fallback
+        if codec is None:
+            c["rx.foreign"] += 1
+            return None
+        idx = codec.peek_device(arbitration_id, ext)
+        if idx is not None and self._devices[idx].fault.mode == "bus_silence":
+            c[f"rx.{DEVICES[idx]}.silenced"] += 1
+            return None
+        rx = codec.decode(t, arbitration_id, data, ext)
+        if rx is None:
+            return None
+        if not rx.commands:
+            if not rx.partial:
+                c["rx.heartbeat" if rx.heartbeat else "rx.ignored"] += 1
+            return None
+        first = None
+        for i, value, enable in rx.commands:
+            dev = self._devices[i]
+            if dev.fault.mode == "bus_silence":
+                c[f"rx.{dev.name}.silenced"] += 1
+                continue
+            dev.setpoint = value if enable else 0.0
+            dev.expired = False
+            dev.wd_at = t + self._cfg.watchdog_timeout
+            c[f"rx.{dev.name}.commands"] += 1
+            first = first or dev.name
+        return first
 
     def poll(self, t: float) -> list[tuple[int, bytes]]:
-        """Advance to ``t`` and return the status frames due by then, oldest first."""
+        """Advance to ``t`` and return the status frames due by then, oldest first, as
+        (id, data): the standard-id view for the DBC profile (see :meth:`poll_frames`)."""
+        return [(f.arbitration_id, f.data) for f in self.poll_frames(t)]
+
+    def poll_frames(self, t: float) -> list[WireFrame]:
+        """Advance to ``t`` and return the frames due by then, oldest first, with their id
+        kind (extended for DroneCAN and VESC)."""
         self.advance(t)
         t = self._t  # type: ignore[assignment]
         c = self._c
-        out: list[tuple[int, bytes]] = []
+        out: list[WireFrame] = []
+        silent = frozenset(d.idx for d in self._devices if d.fault.mode in _SILENT_MODES)
+        faults = None
+        for codec in self._codecs:
+            if codec.name != "dbc":
+                if faults is None:
+                    faults = {d.idx: self._faults(d) for d in self._devices}
+                out += codec.housekeeping(t, faults, silent)
         late = self._late
         te = t + _EPS
         while late and late[0][0] <= te:
-            _, _, _, fid, data = heapq.heappop(late)
-            out.append((fid, data))
+            out += heapq.heappop(late)[3]
         for dev in self._devices:
             if te < dev.next_status:
                 continue
@@ -560,59 +598,52 @@ class DeviceBank:
             if mode in _SILENT_MODES:
                 c[f"status.{dev.name}.suppressed"] += 1
                 continue
-            fid, data = self._status_frame(dev)
+            frames = self._status_frame(dev)
             c[f"status.{dev.name}.sent"] += 1
             if mode == "late_reply":
-                heapq.heappush(late, (t + dev.fault.delay, self._late_seq, dev.name, fid, data))
+                heapq.heappush(late, (t + dev.fault.delay, self._late_seq, dev.name, frames))
                 self._late_seq += 1
             else:
-                out.append((fid, data))
+                out += frames
         return out
 
-    def _status_frame(self, dev: _Device) -> tuple[int, bytes]:
+    def _faults(self, dev: _Device) -> tuple[bool, ...]:
+        """The fault bits a device reports now: ESC (overtemp, overcurrent, undervoltage,
+        stall, watchdog), fin (stuck, overload, watchdog)."""
         spec = dev.fault
-        enc = self._enc
-        corrupt = spec.mode == "corrupt" and self._rng.random() < spec.prob
-        kind = spec.corrupt
-        if corrupt and kind == "random":
-            kind = "checksum" if self._rng.random() < 0.5 else "counter"
-        if corrupt and kind == "counter" and dev.last_good_counter is None:
-            kind = "checksum"  # nothing accepted yet: a repeat is not possible
-        saved = None
-        if corrupt and kind == "counter":
-            saved = enc.counters[dev.status_name]
-            enc.counters[dev.status_name] = dev.last_good_counter  # type: ignore[assignment]
+        stuck = spec.mode == "stuck" and not spec.silent
         if isinstance(dev, _Esc):
             cfg = self._cfg
             cur = self._esc_current(dev.n)
             volt = cfg.voltage_nominal - cfg.internal_resistance * cur
-            stuck = spec.mode == "stuck" and not spec.silent
-            fid, data = enc.encode_esc_status(
-                dev.n, cur, volt, dev.temp,
-                overtemp=dev.temp >= cfg.derate_temp,
-                overcurrent=cur > cfg.overcurrent_limit,
-                undervoltage=volt < cfg.undervoltage_limit,
-                stall=stuck,
-                watchdog=dev.expired,
-            )
+            return (dev.temp >= cfg.derate_temp, cur > cfg.overcurrent_limit,
+                    volt < cfg.undervoltage_limit, stuck, dev.expired)
+        return (stuck, False, dev.expired)
+
+    def _status_frame(self, dev: _Device) -> list[WireFrame]:
+        spec = dev.fault
+        codec = self._by_dev[dev.idx]
+        rng = self._rng
+        corrupt = spec.mode == "corrupt" and rng.random() < spec.prob
+        kind = spec.corrupt
+        if corrupt and kind == "random":
+            kind = "checksum" if rng.random() < 0.5 else "counter"
+        if corrupt and kind == "counter" and not codec.can_repeat(dev.idx):
+            kind = "checksum"  # nothing accepted yet: a repeat is not possible
+        how = kind if corrupt else None
+        faults = self._faults(dev)
+        t = self._t if self._t is not None else 0.0
+        if isinstance(dev, _Esc):
+            cfg = self._cfg
+            cur = self._esc_current(dev.n)
+            volt = cfg.voltage_nominal - cfg.internal_resistance * cur
+            frames = codec.esc_status(t, dev.n, cur, volt, dev.temp, faults, how, rng)
         else:
             assert isinstance(dev, _Fin)
-            fid, data = enc.encode_fin_status(
-                dev.index, dev.angle,
-                stuck=spec.mode == "stuck" and not spec.silent,
-                watchdog=dev.expired,
-            )
-        if saved is not None:
-            enc.counters[dev.status_name] = saved
+            frames = codec.fin_status(t, dev.index, dev.angle, faults, how, rng)
         if corrupt:
             self._c[f"status.{dev.name}.corrupted"] += 1
-            if kind == "checksum":
-                b = bytearray(data)
-                b[7] ^= self._rng.randrange(1, 256)
-                data = bytes(b)
-        else:
-            dev.last_good_counter = data[6] >> 4
-        return fid, data
+        return frames
 
     # ------------------------------------------------------------------ physical outputs
 

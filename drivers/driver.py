@@ -14,8 +14,15 @@ Per controller command (:meth:`ActuatorDriver.command`), in this order:
 3. each output is put on the wire grid (0.1 rev/min, 0.01 deg) rounding **toward zero**, so
    a value on the wire never exceeds a magnitude limit; the rate error this adds is below one
    resolution step between two frames;
-4. ESC_Command and FIN1..4_Command are encoded (:class:`~drivers.codec.FrameEncoder`) and
-   submitted to the :class:`~drivers.jitter.JitterSchedule` (no delay unless configured).
+4. the setpoints are encoded by the protocol profile (``protocol=``, :mod:`drivers.protocol`;
+   default the rig's DBC: ESC_Command and FIN1..4_Command by
+   :class:`~drivers.codec.FrameEncoder`) and submitted to the
+   :class:`~drivers.jitter.JitterSchedule` (no delay unless configured).
+
+The protocol changes only the frames and the addressing: DroneCAN (``esc.RPMCommand`` /
+``RawCommand``, ``actuator.ArrayCommand``, ``NodeStatus`` as the heartbeat) or VESC
+(``SET_RPM`` in ERPM, no heartbeat) put the same limited values on their own wire grids
+(integer rev/min, float16 rad, 1/pole_pairs rev/min), again rounding toward zero.
 
 :meth:`ActuatorDriver.poll` releases due frames and runs the time-driven parts: the watchdog
 (no valid command for ``watchdog_timeout`` -> neutral, i.e. 0 rpm and fins 0, sent *through the
@@ -44,15 +51,13 @@ from drivers import codec
 from drivers.codec import (
     CHANNEL_BITS,
     DriverState,
-    FrameDecoder,
-    FrameEncoder,
     fin_command_name,
-    fin_status_name,
     load_database,
     mix_fins,
     unmix_fins,
 )
 from drivers.jitter import JitterConfig, JitterConfigError, JitterSchedule, JitterStats
+from drivers.protocol import Profile, ProtocolConfigError, RxEvent, make_profile
 from drivers.limits import (
     ChannelState,
     FinLimits,
@@ -78,6 +83,7 @@ __all__ = [
     "FinFaults",
     "OutFrame",
     "ActuatorDriver",
+    "RxEvent",
     "hardware_ceilings",
 ]
 
@@ -314,14 +320,16 @@ class CommandResult(NamedTuple):
 
 
 class OutFrame(NamedTuple):
-    """A frame to put on the bus: release time (s), id, 8 data bytes, ``kind`` ("command",
-    "neutral" or "heartbeat") and ``t_submit``, the time the driver produced it."""
+    """A frame to put on the bus: release time (s), id, data bytes (8 for the DBC), ``kind``
+    ("command", "neutral" or "heartbeat"), ``t_submit``, the time the driver produced it,
+    and ``is_extended_id`` (29-bit id: DroneCAN, VESC)."""
 
     t_release: float
     arbitration_id: int
     data: bytes
     kind: str
     t_submit: float
+    is_extended_id: bool = False
 
 
 class EscFaults(NamedTuple):
@@ -396,20 +404,6 @@ class Feedback(NamedTuple):
         }
 
 
-_ESC_FAULT_SIGNALS = ("Fault_Overtemp", "Fault_Overcurrent", "Fault_Undervoltage",
-                      "Fault_Stall", "Fault_Watchdog")
-_FIN_FAULT_SIGNALS = ("Fault_Stuck", "Fault_Overload", "Fault_Watchdog")
-
-
-def _quantize(v: float, res: float) -> float:
-    """Nearest multiple of ``res`` not larger in magnitude than ``v`` (float noise aside)."""
-    r = round(v / res)
-    q = r * res
-    if abs(q) > abs(v) + 1e-9 * res:
-        q = (r - 1 if r > 0 else r + 1) * res
-    return q
-
-
 def _jitter_config(cfg: Any) -> JitterConfig:
     if cfg is None:
         return JitterConfig()
@@ -456,24 +450,36 @@ class ActuatorDriver:
         config: DriverConfig | None = None,
         jitter: JitterConfig | Mapping[str, Any] | None = None,
         initial: tuple[float, float, float] | None = None,
+        protocol: Profile | Mapping[str, Any] | str | None = None,
     ) -> None:
         """``initial`` = (n, delta_s, delta_r) the actuators are at when the driver starts
-        (the limiter ramps from there); default at rest."""
+        (the limiter ramps from there); default at rest. ``protocol``: what each device
+        speaks (a :class:`drivers.protocol.Profile`, a ``protocol`` table, a name, or None
+        for the rig's DBC)."""
         if config is None:
             config = DriverConfig()
         if not isinstance(config, DriverConfig):
             raise DriverConfigError(f"config must be a DriverConfig, got {config!r}")
-        self._enc = FrameEncoder()
-        self._dec = FrameDecoder(self._enc.database)
-        self._status_index = {"ESC_Status": 0}
-        self._status_index.update({fin_status_name(i): i for i in (1, 2, 3, 4)})
-        ceil = hardware_ceilings()
-        self._ceil = ceil
-        self._n_res = ceil.n_resolution
         wire = {_wire_field(fin_command_name(i), "Angle")[1:] for i in (1, 2, 3, 4)}
-        if len(wire) != 1:  # the quantization below is shared by the four fins
+        if len(wire) != 1:  # the DBC quantization is shared by the four fins
             raise DriverConfigError("auv.dbc: the four FINk_Command.Angle fields must match")
-        (self._f_res, self._f_si), = wire  # fins are quantized in DBC units (deg)
+        try:
+            self._profile = make_profile(protocol)
+            codecs = self._profile.driver_codecs()
+        except ProtocolConfigError as e:
+            raise DriverConfigError(str(e)) from None
+        self._codecs = codecs
+        self._esc_codec = next(k for k in codecs if 0 in k.devices)
+        self._fin_codec = next(k for k in codecs if 1 in k.devices)
+        # frames no codec claims go to the DBC codec (it counts unknown ids), if there is one
+        self._fallback = next((k for k in codecs if k.name == "dbc"), None)
+        self._foreign = 0
+        we, wf = self._esc_codec.wire(), self._fin_codec.wire()
+        ceil = Ceilings(we.n_max, wf.delta_max, we.n_resolution, wf.delta_resolution)
+        self._ceil = ceil
+        self._qn = self._esc_codec.quantize_n
+        self._qf = self._fin_codec.quantize_fin
+        self.last_event: RxEvent | None = None
 
         self._sched = JitterSchedule(_jitter_config(jitter))
         self._apply_config(config)
@@ -494,7 +500,7 @@ class ActuatorDriver:
         self._next_hb: float | None = None
         self._last_seq: int | None = None
         self._rx_t: list[float | None] = [None] * 5
-        self._rx_sig: list[dict[str, Any] | None] = [None] * 5
+        self._rx_sig: list[Any] = [None] * 5  # drivers.protocol.Status per device
         self._rx_fault = [False] * 5
 
         names = [
@@ -519,6 +525,15 @@ class ActuatorDriver:
     # ------------------------------------------------------------------ configuration
 
     def _apply_config(self, cfg: DriverConfig) -> None:
+        ceil = self._ceil
+        if cfg.thruster.n_max > ceil.n_max:
+            raise DriverConfigError(
+                f"thruster.n_max = {cfg.thruster.n_max!r} rev/min exceeds what the ESC's "
+                f"protocol ({self._profile.config.esc}) carries: {ceil.n_max:g} rev/min")
+        if cfg.fins.delta_max > ceil.delta_max:
+            raise DriverConfigError(
+                f"fins.delta_max = {cfg.fins.delta_max!r} rad exceeds what the fins' protocol "
+                f"({self._profile.config.fins}) carries: {ceil.delta_max:.6g} rad")
         self._cfg = cfg
         self._default_mix = cfg.fin_mix == DEFAULT_FIN_MIX
         self._unmix = _pinv(cfg.fin_mix)
@@ -526,6 +541,16 @@ class ActuatorDriver:
     @property
     def config(self) -> DriverConfig:
         return self._cfg
+
+    @property
+    def profile(self) -> Profile:
+        """The protocols the devices speak."""
+        return self._profile
+
+    @property
+    def ceilings(self) -> Ceilings:
+        """What the profile's command frames can carry (commands beyond are garbage)."""
+        return self._ceil
 
     @property
     def jitter(self) -> JitterConfig:
@@ -572,8 +597,11 @@ class ActuatorDriver:
         c = self._c
         st = self._sched.stats
         c["frames.dropped_jitter"] = st.dropped_random + st.dropped_burst + st.dropped_stale
-        for k, v in self._dec.counters.items():
-            c[f"rx.{k}"] = v
+        for cod in self._codecs:
+            for k, v in cod.rx_counters().items():
+                c[f"rx.{k}"] = v
+        if self._fallback is None:
+            c["rx.foreign"] = self._foreign
         return c
 
     @property
@@ -667,16 +695,13 @@ class ActuatorDriver:
     def _apply(self, t: float, n: float, angles: tuple[float, ...], kind: str) -> ChannelFlags:
         """Limit, quantize, encode and submit one full set of outputs."""
         cfg = self._cfg
-        enc = self._enc
-        submit = self._sched.submit
         c = self._c
         n_out, f_th, self._th = limit_thruster(n, t, self._th, cfg.thruster)
-        n_q = _quantize(n_out, self._n_res)
-        fid, data = enc.encode_esc_command(n_q, True)
-        submit(fid, t, (data, kind))
+        n_q = self._qn(n_out)
+        frames = self._esc_codec.encode_esc(t, n_q)
         flim = cfg.fins
         fst = self._fin_st
-        res, si = self._f_res, self._f_si
+        qf = self._qf
         ff = []
         qs = []
         key = None
@@ -685,14 +710,12 @@ class ActuatorDriver:
             if key != (a, st):  # a fin pair fed alike stays alike: same result, computed once
                 key = (a, st)
                 v, f, new = limit_fin(a, t, st, flim)
-                q = _quantize(v / si, res) * si
+                q = qf(v)
             fst[i] = new
-            fid, data = enc.encode_fin_command(i + 1, q, True)
-            submit(fid, t, (data, kind))
             ff.append(f)
             qs.append(q)
-        c["frames.produced"] += 5
-        c["frames." + kind] += 5
+        frames += self._fin_codec.encode_fins(t, tuple(qs))
+        self._submit(t, frames, kind)
         flags = ChannelFlags(f_th, ff[0], ff[1], ff[2], ff[3])
         if f_th or ff[0] or ff[1] or ff[2] or ff[3]:
             for f, keys in zip(flags, self._limit_keys):
@@ -732,11 +755,12 @@ class ActuatorDriver:
         hb = self._next_hb
         if hb is None or te >= hb:
             fl = self._flags
-            fid, data = self._enc.encode_heartbeat(
-                self._state, int(fl.combined), fl.channel_bits)
-            self._sched.submit(fid, t, (data, "heartbeat"))
-            c["frames.produced"] += 1
-            c["frames.heartbeat"] += 1
+            frames = []
+            for cod in self._codecs:
+                if cod.has_heartbeat:
+                    frames += cod.encode_heartbeat(t, self._state, int(fl.combined),
+                                                     fl.channel_bits)
+            self._submit(t, frames, "heartbeat")
             p = cfg.heartbeat_period
             hb = t + p if hb is None else hb + p
             self._next_hb = hb if hb > te else t + p
@@ -744,8 +768,17 @@ class ActuatorDriver:
         if not rel:
             return []
         c["frames.sent"] += len(rel)
-        return [OutFrame(r.t_release, r.frame_id, r.payload[0], r.payload[1], r.t_submit)
-                for r in rel]
+        return [OutFrame(r.t_release, r.payload[3], r.payload[0], r.payload[1], r.t_submit,
+                         r.payload[2]) for r in rel]
+
+    def _submit(self, t: float, frames: list, kind: str) -> None:
+        submit = self._sched.submit
+        for fid, data, ext in frames:
+            # the jitter keeps per-id order; an extended id is another id than a standard one
+            submit(fid | (1 << 29) if ext else fid, t, (data, kind, ext, fid))
+        c = self._c
+        c["frames.produced"] += len(frames)
+        c["frames." + kind] += len(frames)
 
     def _neutral(self, t: float) -> None:
         self._apply(t, 0.0, (0.0, 0.0, 0.0, 0.0), "neutral")
@@ -789,24 +822,39 @@ class ActuatorDriver:
     ) -> Feedback | None:
         """A received frame at time ``t`` (s). A valid status frame updates the feedback and
         returns :meth:`feedback` at ``t``; anything else returns None (counted)."""
+        ev = self.receive(t, arbitration_id, data, is_extended_id)
+        return None if ev.status is None else self.feedback(t)
+
+    def receive(self, t: float, arbitration_id: int, data: bytes,
+                is_extended_id: bool = False) -> RxEvent:
+        """Like :meth:`on_frame`, returning what the frame was (:class:`RxEvent`: outcome,
+        the status, and which device's status message it completed, if any)."""
         if not _isfinite(t):
             raise ValueError(f"receive time must be finite, got {t!r}")
-        d = self._dec.decode(arbitration_id, data, t, is_extended_id)
+        ext = bool(is_extended_id)
+        for cod in self._codecs:
+            if cod.claims(arbitration_id, ext):
+                break
+        else:
+            cod = self._fallback
         c = self._c
-        if d is None:
-            c["feedback.rejected"] += 1
-            return None
-        idx = self._status_index.get(d.name)
-        if idx is None:
+        if cod is None:
+            self._foreign += 1
             c["feedback.ignored"] += 1
-            return None
-        c["feedback.accepted"] += 1
-        sig = d.signals
-        self._rx_t[idx] = t
-        self._rx_sig[idx] = sig
-        names = _ESC_FAULT_SIGNALS if idx == 0 else _FIN_FAULT_SIGNALS
-        self._rx_fault[idx] = any(sig[k] for k in names)
-        return self.feedback(t)
+            ev = RxEvent("ignored")
+            self.last_event = ev
+            return ev
+        ev = cod.decode(t, arbitration_id, data, ext)
+        self.last_event = ev
+        key = "feedback." + ev.outcome
+        c[key] = c.get(key, 0) + 1
+        st = ev.status
+        if st is not None:
+            idx = st.device
+            self._rx_t[idx] = t
+            self._rx_sig[idx] = st
+            self._rx_fault[idx] = st.fault
+        return ev
 
     def feedback(self, t: float) -> Feedback:
         """The latest status of every device, with ages and stale flags at time ``t`` (s)."""
@@ -818,8 +866,8 @@ class ActuatorDriver:
             n = cur = volt = temp = None
             ef = EscFaults()
         else:
-            n, cur, volt, temp = esc["RPM"], esc["Current"], esc["Voltage"], esc["Temperature"]
-            ef = EscFaults(*(esc[k] for k in _ESC_FAULT_SIGNALS))
+            n, cur, volt, temp = esc.values
+            ef = EscFaults(*esc.faults)
         angles: list[float | None] = []
         faults = []
         for sig in self._rx_sig[1:]:
@@ -827,8 +875,8 @@ class ActuatorDriver:
                 angles.append(None)
                 faults.append(FinFaults())
             else:
-                angles.append(sig["Angle"])
-                faults.append(FinFaults(*(sig[k] for k in _FIN_FAULT_SIGNALS)))
+                angles.append(sig.values[0])
+                faults.append(FinFaults(*sig.faults))
         ds, dr = self._unmix_feedback(angles)
         return Feedback(t, n, cur, volt, temp, ef, tuple(angles), tuple(faults), ds, dr,
                         ages, stale)
