@@ -258,13 +258,43 @@ def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
     t0 = time.perf_counter()
     row = _empty_row(task)
     try:
-        scn = load_scenario(scenario, parse_overrides(list(task.overrides)))
-        res = run(scn)
+        res = run(_scenario_for(scenario, task))
         row.update(_metrics(res.summary, res.columns))
     except Exception as e:  # recorded, with its seed: a sweep never drops a run
         row.update(status="error", diverged=False, reason=f"{type(e).__name__}: {e}")
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+_SEED_KEYS = ("run.seed", "rig.jitter.seed")
+_cache: dict[str, Any] = {}
+
+
+def _scenario_for(scenario: str, task: RunTask) -> Any:
+    """``load_scenario(scenario, task.overrides)``. Runs of one grid point differ only in the
+    seed keys the sweep sets (:data:`_SEED_KEYS`), so the point's scenario is loaded once per
+    worker (the path's arc-length tables take most of a load) and given each run's seed:
+    ``Scenario.seed``, ``raw`` and, when the sweep set it, ``rig.jitter.seed`` — the only
+    places ``load_scenario`` puts them (tests/test_sweep.py checks rows against fresh loads)."""
+    from dataclasses import replace
+
+    seeds = {_set_key(i): i.split("=", 1)[1].strip() for i in task.overrides
+             if _set_key(i) in _SEED_KEYS}
+    rest = tuple(i for i in task.overrides if _set_key(i) not in _SEED_KEYS)
+    key = json.dumps([scenario, rest, sorted(seeds)])
+    base = _cache.get(key)
+    if base is None:
+        base = load_scenario(scenario, parse_overrides(list(task.overrides)))
+        _cache.clear()
+        _cache[key] = base
+    seed = int(seeds["run.seed"])
+    raw = {**base.raw, "run": {**base.raw["run"], "seed": seed}}
+    rig = base.rig
+    if "rig.jitter.seed" in seeds:
+        js = int(seeds["rig.jitter.seed"])
+        raw["rig"] = {**raw["rig"], "jitter": {**raw["rig"]["jitter"], "seed": js}}
+        rig = replace(rig, jitter={**rig.jitter, "seed": js})
+    return replace(base, seed=seed, raw=raw, rig=rig)
 
 
 def _metrics(s: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, Any]:

@@ -78,6 +78,21 @@ def _task_of(row):
                    tuple(json.loads(row["overrides"])))
 
 
+def test_direct_path_rows_match_fresh_loads(tmp_path):
+    """Workers load a grid point's scenario once and give each run its seed; on the direct
+    path too the rows are those of fresh single runs, and the seeds differ."""
+    spec = SweepSpec("figure8", overrides=("run.duration=8",),
+                     grid=parse_grid(["current.speed=0.1,0.3"]), seeds=(1, 2, 5), jobs=1)
+    rows = execute(spec, tmp_path, progress=False, plots=False).rows
+    assert len(rows) == 6 and len({r["rms_total_m"] for r in rows}) == 6
+    for r in rows:
+        sets = json.loads(r["overrides"])
+        assert not any(s.startswith("rig.") for s in sets)
+        s = run(load_scenario("figure8", parse_overrides(sets))).summary
+        assert r["rms_total_m"] == s["table1_rms_m"]["total"] and r["seed"] == s["seed"]
+        assert r["max_error_m"] == s["max_error_m"]
+
+
 def test_a_row_is_what_hil_sim_prints(jitter_sweep, tmp_path, capsys):
     row = _rows(jitter_sweep)[-1]  # the largest jitter, the last seed
     args = ["sim", "figure8", "--no-plots", "--json", "--out", str(tmp_path / "one")]

@@ -1,0 +1,122 @@
+"""Benchmark of Monte-Carlo sweeps (issue 6): `python bench/bench_sweep.py [--quick]`.
+
+1. The target: a 256-run sweep (256 seeds) of the default scenario `figure8` (one 187.7 s lap
+   each, direct command path) on every core, timed end to end by `hil.sweep.execute` (pool
+   start, the runs, writing runs/points CSV + Parquet and the plots), best and median of
+   ``--repeats`` sweeps. Target: <= 15 s wall on 2 cores (about 3,200x real time in aggregate).
+2. The same 16 seeds with `--jobs 1`, for the per-run cost and the parallel speed-up.
+3. The jitter sweep of the acceptance: 3 settings of a uniform delay of every CAN frame on
+   [0, high] (high = 0, 0.1, 0.3 s) x 16 seeds on the driver command path, full laps: its
+   wall time and the Table-1 summary it gives.
+
+Prints the load average before and after each part: run it on a quiet machine (load < 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import write_section  # noqa: E402
+
+from hil.sweep import SweepSpec, execute, parse_grid  # noqa: E402
+
+
+def _load() -> str:
+    return "/".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def _sweep(spec: SweepSpec) -> tuple[float, object]:
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        res = execute(spec, Path(d) / "sweep", progress=False, plots=True)
+        return time.perf_counter() - t0, res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--runs", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--jobs", type=int, default=0)
+    ap.add_argument("--no-write", action="store_true", help="print only")
+    args = ap.parse_args()
+    jobs = args.jobs or os.cpu_count() or 1
+
+    loads = [f"before: {_load()}"]
+    big = SweepSpec("figure8", seeds=tuple(range(1, args.runs + 1)), jobs=jobs)
+    walls, phases = [], []
+    res = None
+    for _ in range(args.repeats):
+        w, res = _sweep(big)
+        walls.append(w)
+        phases.append(res.info["timing"]["wall_time_s"])
+        print(f"{args.runs} runs on {jobs} workers: {w:.2f} s (runs {phases[-1]:.2f} s), "
+              f"load {_load()}", flush=True)
+    loads.append(f"after the {args.runs}-run sweeps: {_load()}")
+    info = res.info
+    sim_s = info["timing"]["simulated_s"]
+    per_run_cpu = info["timing"]["cpu_s_in_runs"] / info["runs_done"]
+    best, med = min(walls), statistics.median(walls)
+    totals = [r["rms_total_m"] for r in res.rows]
+
+    serial = SweepSpec("figure8", seeds=tuple(range(1, 17)), jobs=1)
+    w1, r1 = _sweep(serial)
+    per_run_serial = r1.info["timing"]["wall_time_s"] / 16
+    loads.append(f"after the serial sweep: {_load()}")
+    print(f"16 runs on 1 worker: {w1:.2f} s ({per_run_serial * 1e3:.0f} ms per run)", flush=True)
+
+    jit = SweepSpec("figure8", overrides=("run.command_path=driver",
+                                          "rig.jitter.distribution=uniform"),
+                    grid=parse_grid(["rig.jitter.high=0.0,0.1,0.3"]),
+                    seeds=tuple(range(1, 17)), jobs=jobs)
+    wj, rj = _sweep(jit)
+    loads.append(f"after the jitter sweep: {_load()}")
+    print(f"jitter sweep 48 runs: {wj:.2f} s", flush=True)
+    jrows = []
+    for p in rj.points:
+        jrows.append(
+            f"| {p['rig.jitter.high']:g} | {p['ok']}/{p['runs']} | {p['rms_total_m_mean']:.4f} | "
+            f"{p['rms_total_m_p5']:.4f} | {p['rms_total_m_p50']:.4f} | {p['rms_total_m_p95']:.4f} "
+            f"| {p['rms_total_m_max']:.4f} | {p['rms_lateral_m_mean']:.4f} |")
+    drops = [r["drv_frames_dropped_jitter"] for r in rj.rows]
+    per_run_drv = rj.info["timing"]["cpu_s_in_runs"] / rj.info["runs_done"]
+
+    body = f"""
+`python bench/bench_sweep.py` ({args.repeats} sweeps of {args.runs} runs, then 16 runs serially,
+then the jitter sweep). Each sweep is timed end to end around `hil.sweep.execute`: pool start,
+every run (`load_scenario` + `hil.sim.run`), and writing `runs.csv`/`.parquet`,
+`points.csv`/`.parquet`, `sweep.json` and the plots. Load average (1/5/15 min)
+{'; '.join(loads)}.
+
+| quantity | value | target |
+|---|---|---|
+| {args.runs}-run sweep of `figure8` (256 seeds, {sim_s / info['runs_done']:.1f} s laps, direct path), {jobs} workers, best of {args.repeats} | **{best:.2f} s** wall ({sim_s / best:,.0f}x real time in aggregate) | <= 15 s |
+| the same, median of {args.repeats} | {med:.2f} s (all: {', '.join(f'{w:.2f}' for w in walls)}) | |
+| runs phase only (pool + runs, no files), best | {min(phases):.2f} s | |
+| CPU time per run inside the workers | {per_run_cpu * 1e3:.0f} ms | |
+| 16 runs on 1 worker | {w1:.2f} s ({per_run_serial * 1e3:.0f} ms per run); speed-up on {jobs} workers {per_run_serial * args.runs / best:.2f}x | |
+| total RMS over the {args.runs} seeds: mean / p5 / p95 / max | {statistics.mean(totals):.4f} / {sorted(totals)[int(0.05 * len(totals))]:.4f} / {sorted(totals)[int(0.95 * len(totals)) - 1]:.4f} / {max(totals):.4f} m | |
+
+Jitter sweep on the driver command path (`--set run.command_path=driver --set
+rig.jitter.distribution=uniform --grid rig.jitter.high=0.0,0.1,0.3 --seeds 16`, full laps):
+{wj:.2f} s wall for 48 runs on {jobs} workers ({per_run_drv * 1e3:.0f} ms CPU per run: the driver
+core, the devices and a plant step split at every frame release); frames dropped by the
+schedule (stale: overtaken by a newer frame of the same id) per run: {min(drops)} to {max(drops)}.
+
+| jitter high [s] | ok/runs | total mean [m] | p5 | p50 | p95 | max | lateral mean [m] |
+|---|---|---|---|---|---|---|---|
+{chr(10).join(jrows)}
+"""
+    print(body)
+    if not args.no_write:
+        write_section("sweep", "Monte-Carlo sweeps (hil sweep)", body)
+
+
+if __name__ == "__main__":
+    main()
