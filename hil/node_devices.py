@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from drivers.codec import load_database
 from drivers.devices import DeviceBank, DeviceConfig
 
 from .canbus import BusConfig, open_bus
@@ -30,9 +29,10 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
     rig = scn.rig
     _, act0 = initial_state(scn, scn.reference.desired(0.0))
     lockstep = rig.clock == "lockstep"
+    from .node_driver import protocol_profile
+
     bank = DeviceBank(device_config(scn), seed=scn.seed, t0=0.0 if lockstep else None,
-                      initial=act0)
-    hb_id = load_database().get_message_by_name("Driver_Heartbeat").frame_id
+                      initial=act0, protocol=protocol_profile(scn))
     period = scn.controller.period
     clock = RigClock(rig.time_scale)
     # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
@@ -59,8 +59,10 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                 break
             if lockstep:
                 f = bus.recv(0.05)
-                if f is not None and f.arbitration_id != hb_id:
-                    bank.on_frame(bank_t, f.arbitration_id, f.data)  # acts from t_k
+                if f is not None and not bank.is_step_mark(f.arbitration_id, f.data,
+                                                           f.is_extended_id):
+                    bank.on_frame(bank_t, f.arbitration_id, f.data,
+                                  f.is_extended_id)  # acts from t_k
                 elif f is not None:
                     with lock:
                         # the step's clock tick travels over Zenoh and may arrive after the
@@ -72,8 +74,8 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                     if fresh:
                         bank_t = t + period
                         bank.advance(bank_t)
-                        for arb, data in bank.poll(bank_t):
-                            bus.send(arb, data)
+                        for fr in bank.poll_frames(bank_t):
+                            bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
                     else:
                         node.count("lockstep.heartbeat_without_tick")
                 now = bank_t
@@ -83,10 +85,10 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                 f = bus.recv(wait)
                 now = clock.now()
                 if f is not None:
-                    bank.on_frame(now, f.arbitration_id, f.data)
+                    bank.on_frame(now, f.arbitration_id, f.data, f.is_extended_id)
                 bank.advance(now)
-                for arb, data in bank.poll(now):
-                    bus.send(arb, data)
+                for fr in bank.poll_frames(now):
+                    bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
             if time.monotonic() >= next_diag:
                 node.counters.update(bank.counters)
                 node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})

@@ -9,6 +9,10 @@ Lockstep: time is the plant's clock. On tick k the driver takes command k (or, i
 within ``COMMAND_WAIT`` of wall time, nothing: its watchdog then runs on simulated time), sends
 the step's frames with the heartbeat last — the devices' end-of-step mark — waits for the
 devices' status frames of that step and publishes ``feedback`` for step k.
+
+Protocol: ``[rig.driver.protocol]`` (``esc`` = dbc | dronecan | vesc, ``fins`` = dbc |
+dronecan, and the ``dronecan`` / ``vesc`` tables; see drivers/protocol.py, docs/protocols.md)
+picks what the driver speaks to each device; the emulated devices read the same table.
 """
 
 from __future__ import annotations
@@ -20,15 +24,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from drivers.codec import load_database
 from drivers.driver import ActuatorDriver, DriverConfig
 from drivers.jitter import JitterConfig
+from drivers.protocol import Profile, make_profile
 
 from .canbus import BusConfig, CaptureWriter, open_bus
 from .node import Node, RigClock, install_stop_handlers, percentiles as _percentiles
 from .sim import initial_state
 
-__all__ = ["run_driver", "driver_config", "COMMAND_WAIT", "STATUS_WAIT"]
+__all__ = ["run_driver", "driver_config", "protocol_profile", "COMMAND_WAIT",
+           "STATUS_WAIT"]
 
 FEEDBACK_PERIOD = 0.02  # s between feedback messages in wall mode (status frames at 50 Hz)
 COMMAND_WAIT = 0.5  # s of wall time a lockstep tick waits for its command
@@ -37,21 +42,24 @@ STATUS_WAIT = 0.5  # s of wall time a lockstep step waits for the devices' statu
 
 def driver_config(scn: Any) -> tuple[DriverConfig, JitterConfig | None]:
     cp = scn.controller
-    cfg = DriverConfig.from_dict({"thruster": cp.thruster, "fins": cp.fins, **scn.rig.driver})
+    table = {k: v for k, v in scn.rig.driver.items() if k != "protocol"}
+    protocol_profile(scn)  # a bad protocol table is an error here, before any node starts
+    cfg = DriverConfig.from_dict({"thruster": cp.thruster, "fins": cp.fins, **table})
     jit = JitterConfig(**scn.rig.jitter) if scn.rig.jitter else None
     return cfg, jit
+
+
+def protocol_profile(scn: Any) -> Profile:
+    """What each device speaks: ``rig.driver.protocol`` (absent = the rig's DBC)."""
+    return make_profile(scn.rig.driver.get("protocol"))
 
 
 def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
     rig = scn.rig
     cfg, jit = driver_config(scn)
     _, act0 = initial_state(scn, scn.reference.desired(0.0))
-    drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0))
-    db = load_database()
-    hb_id = db.get_message_by_name("Driver_Heartbeat").frame_id
-    status_ids = {db.get_message_by_name(n).frame_id
-                  for n in ("ESC_Status", "FIN1_Status", "FIN2_Status", "FIN3_Status",
-                            "FIN4_Status")}
+    drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn))
+    status_ids = {0, 1, 2, 3, 4}  # devices (ESC, FIN1..4) heard from in a lockstep step
     lock = threading.Lock()
     lockstep = rig.clock == "lockstep"
     clock = RigClock(rig.time_scale)
@@ -68,14 +76,14 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
         def send(frames: list, t_nav_pub: float | None = None) -> None:
             # the heartbeat goes last: in lockstep it tells the devices the step is complete
             first = True
-            for fr in sorted(frames, key=lambda f: f.arbitration_id == hb_id):
-                bus.send(fr.arbitration_id, fr.data)
+            for fr in sorted(frames, key=lambda f: f.kind == "heartbeat"):
+                bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
                 if first and t_nav_pub is not None:
                     # end-to-end: plant state published -> first frame of its command on the bus
                     latencies.append(time.monotonic() - t_nav_pub)
                     first = False
                 if capture:
-                    capture.write_sent(fr.arbitration_id, fr.data)
+                    capture.write_sent(fr.arbitration_id, fr.data, fr.is_extended_id)
 
         def apply(now: float, msg: dict[str, Any]) -> list:
             res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"])
@@ -113,10 +121,10 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                     capture.write(f, rx=True)
                 with cv:
                     now = st["step_t"] + scn.controller.period if lockstep else clock.now()
-                    drv.on_frame(now, f.arbitration_id, f.data)
+                    ev = drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
                     if lockstep:
-                        if st["wait_status"] and f.arbitration_id in status_ids:
-                            st["seen"].add(f.arbitration_id)
+                        if st["wait_status"] and ev.heard is not None:
+                            st["seen"].add(ev.heard)
                             cv.notify_all()
                         continue
                     fb = None
