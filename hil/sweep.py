@@ -211,10 +211,12 @@ class SweepSpec:
 
     def prepare(self) -> list[RunTask]:
         """Validate every grid point (loading its scenario once) and list the runs:
-        points x seeds, point-major. Raises :class:`ScenarioError` naming the bad point."""
+        points x seeds, point-major. Raises :class:`ScenarioError` naming the bad point, or
+        when rig.jitter/driver/devices keys are given but no point is on the driver path."""
         pin_jitter_seed = "rig.jitter.seed" not in (
             [_set_key(i) for i in self.overrides] + [a.key for a in self.grid])
         tasks: list[RunTask] = []
+        any_driver = False
         combos = list(itertools.product(*(range(len(a.values)) for a in self.grid)))
         for p, idx in enumerate(combos):
             sets = self._point_sets(idx)
@@ -226,17 +228,18 @@ class SweepSpec:
                 where = ", ".join(f"{k}={v!r}" for k, v in params) or "the base scenario"
                 raise ScenarioError(f"grid point {where}: {e}") from None
             driver = scn.command_path == "driver"
-            if not driver:
-                idle = [k for k in (_set_key(i) for i in sets) if k.startswith(_DRIVER_KEYS)]
-                if idle:
-                    raise ScenarioError(
-                        f"{idle[0]} has no effect on run.command_path=direct: add --set "
-                        "run.command_path=driver to run the commands through the CAN driver core")
+            any_driver = any_driver or driver
             for seed in self.seeds:
                 extra = [f"run.seed={seed}"]
                 if driver and pin_jitter_seed:
                     extra.append(f"rig.jitter.seed={seed}")
                 tasks.append(RunTask(len(tasks), p, params, seed, tuple(sets + extra)))
+        idle = [k for k in [_set_key(i) for i in self.overrides] + [a.key for a in self.grid]
+                if k.startswith(_DRIVER_KEYS)]
+        if idle and not any_driver:
+            raise ScenarioError(
+                f"{idle[0]} has no effect on run.command_path=direct: add --set "
+                "run.command_path=driver to run the commands through the CAN driver core")
         return tasks
 
 

@@ -244,3 +244,17 @@ def test_spec_rejects_bad_values():
         SweepSpec("figure8", seeds=(1, 1))
     with pytest.raises(ScenarioError, match="key=value"):
         SweepSpec("figure8", overrides=("run.duration",))
+
+
+def test_prepare_lists_runs_and_seeds_the_jitter_on_the_driver_path_only():
+    spec = SweepSpec("figure8", overrides=("rig.jitter.distribution=constant",
+                                           "rig.jitter.delay=0.02"),
+                     grid=parse_grid(["run.command_path=direct,driver"]), seeds=(7, 8))
+    tasks = spec.prepare()
+    assert [(t.point, t.seed) for t in tasks] == [(0, 7), (0, 8), (1, 7), (1, 8)]
+    assert tasks[0].params == (("run.command_path", "direct"),)
+    assert "rig.jitter.seed=7" not in tasks[0].overrides
+    assert tasks[3].overrides[-2:] == ("run.seed=8", "rig.jitter.seed=8")
+    pinned = SweepSpec("figure8", overrides=("run.command_path=driver", "rig.jitter.seed=3"),
+                       seeds=(1, 2)).prepare()
+    assert all(t.overrides[-1].startswith("run.seed=") for t in pinned)
