@@ -62,6 +62,7 @@ def main() -> None:
     info = res.info
     sim_s = info["timing"]["simulated_s"]
     per_run_cpu = info["timing"]["cpu_s_in_runs"] / info["runs_done"]
+    per_run_wall = info["timing"]["wall_s_in_runs"] / info["runs_done"]
     best, med = min(walls), statistics.median(walls)
     totals = [r["rms_total_m"] for r in res.rows]
 
@@ -99,13 +100,14 @@ every run (`load_scenario` + `hil.sim.run`), and writing `runs.csv`/`.parquet`,
 | {args.runs}-run sweep of `figure8` (256 seeds, {sim_s / info['runs_done']:.1f} s laps, direct path), {jobs} workers, best of {args.repeats} | **{best:.2f} s** wall ({sim_s / best:,.0f}x real time in aggregate) | <= 15 s |
 | the same, median of {args.repeats} | {med:.2f} s (all: {', '.join(f'{w:.2f}' for w in walls)}) | |
 | runs phase only (pool + runs, no files), best | {min(phases):.2f} s | |
-| CPU time per run inside the workers | {per_run_cpu * 1e3:.0f} ms | |
+| per run inside the workers (last sweep): CPU time / wall time | {per_run_cpu * 1e3:.0f} ms / {per_run_wall * 1e3:.0f} ms | |
+| runs x CPU per run / {jobs} workers (what the runs need of {jobs} idle cores) | {args.runs * per_run_cpu / jobs:.2f} s | |
 | 16 runs on 1 worker | {w1:.2f} s ({per_run_serial * 1e3:.0f} ms per run); speed-up on {jobs} workers {per_run_serial * args.runs / best:.2f}x | |
 | total RMS over the {args.runs} seeds: mean / p5 / p95 / max | {statistics.mean(totals):.4f} / {sorted(totals)[int(0.05 * len(totals))]:.4f} / {sorted(totals)[int(0.95 * len(totals)) - 1]:.4f} / {max(totals):.4f} m | |
 
 Jitter sweep on the driver command path (`--set run.command_path=driver --set
 rig.jitter.distribution=uniform --grid rig.jitter.high=0.0,0.1,0.3 --seeds 16`, full laps):
-{wj:.2f} s wall for 48 runs on {jobs} workers ({per_run_drv * 1e3:.0f} ms CPU per run: the driver
+{wj:.2f} s wall for 48 runs on {jobs} workers ({per_run_drv * 1e3:.0f} ms of CPU per run: the driver
 core, the devices and a plant step split at every frame release); frames dropped by the
 schedule (stale: overtaken by a newer frame of the same id) per run: {min(drops)} to {max(drops)}.
 

@@ -69,7 +69,7 @@ RUN_COLUMNS: tuple[str, ...] = (
     *(f"drv_limits_{ch}_{k}" for ch in CHANNELS for k in _LIMIT_NAMES),
     "drv_frames_dropped_jitter", "drv_rejected", "drv_watchdog_trips",
     "held_samples", "failsafe_samples", "dvl_dropouts", "dvl_glitches",
-    "duration_s", "samples", "wall_s", "overrides",
+    "duration_s", "samples", "wall_s", "cpu_s", "overrides",
 )
 STAT_METRICS = ("rms_along_m", "rms_lateral_m", "rms_vertical_m", "rms_total_m", "max_error_m",
                 "chatter_rudder_deg", "chatter_stern_deg", "sat_thruster_magnitude",
@@ -258,7 +258,7 @@ def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
     an ``Exception`` (KeyboardInterrupt passes)."""
     from .sim import run
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     row = _empty_row(task)
     try:
         res = run(_scenario_for(scenario, task))
@@ -266,6 +266,7 @@ def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
     except Exception as e:  # recorded, with its seed: a sweep never drops a run
         row.update(status="error", diverged=False, reason=f"{type(e).__name__}: {e}")
     row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
     return row
 
 
@@ -587,7 +588,8 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
         "interrupted": interrupted,
         "timing": {"wall_time_s": wall, "simulated_s": sim_s,
                    "aggregate_real_time_factor": sim_s / wall if wall > 0 else None,
-                   "cpu_s_in_runs": sum(r["wall_s"] or 0.0 for r in rows)},
+                   "wall_s_in_runs": sum(r["wall_s"] or 0.0 for r in rows),
+                   "cpu_s_in_runs": sum(r["cpu_s"] or 0.0 for r in rows)},
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
     from .messages import json_safe

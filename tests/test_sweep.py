@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 JITTER_HIGH = (0.0, 0.1, 0.3)  # s: uniform delay on [0, high] of every CAN frame
 SEEDS = 16
 # what a row must reproduce exactly (not the wall time)
-EXACT = [c for c in RUN_COLUMNS if c not in ("wall_s", "index", "point")]
+EXACT = [c for c in RUN_COLUMNS if c not in ("wall_s", "cpu_s", "index", "point")]
 
 
 @pytest.fixture(scope="module")
