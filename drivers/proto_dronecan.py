@@ -405,7 +405,7 @@ class DroneCanDeviceCodec(DeviceCodec):
         self.counters = dict.fromkeys(_RX_COUNTERS, 0)
         self._rx = _Reassembly(self.counters)
         self._tid: dict[tuple[int, str], int] = {}
-        self._sent: set[tuple[int, str]] = set()
+        self._good: dict[tuple[int, str], int] = {}  # last transfer id sent uncorrupted
         self._act = {a: k + 1 for k, a in enumerate(cfg.actuator_ids)}
         self._next_ns = -math.inf
         self._boot: float | None = None
@@ -476,19 +476,21 @@ class DroneCanDeviceCodec(DeviceCodec):
         c["ignored"] += 1
         return DeviceRx()
 
-    def _next_tid(self, node: int, what: str, repeat: bool) -> int:
+    def _next_tid(self, node: int, what: str, corrupt: str | None) -> int:
+        """The transfer id to send; a ``counter`` corruption repeats the last good one."""
         key = (node, what)
+        if corrupt == "counter" and key in self._good:
+            return self._good[key]
         tid = self._tid.get(key, 0)
-        if repeat and key in self._sent:
-            return (tid - 1) & 0x1F  # the last one sent again
         self._tid[key] = (tid + 1) & 0x1F
-        self._sent.add(key)
+        if corrupt is None:
+            self._good[key] = tid
         return tid
 
     def can_repeat(self, device: int) -> bool:
         key = (self.cfg.esc_node_id, "EscStatus") if device == 0 else (
             self.cfg.servo_node_id, "ActuatorStatus")
-        return key in self._sent
+        return key in self._good
 
     def _corrupt(self, frames: list[WireFrame], corrupt: str | None, rng: Any) -> list[WireFrame]:
         if corrupt == "checksum":  # the transfer CRC (first two bytes of a multi-frame transfer)
@@ -507,7 +509,7 @@ class DroneCanDeviceCodec(DeviceCodec):
             error_count=self.esc_error_count, voltage=voltage, current=current,
             temperature=temperature + KELVIN, rpm=rpm, power_rating_pct=0,
             esc_index=cfg.esc_index)
-        tid = self._next_tid(cfg.esc_node_id, "EscStatus", corrupt == "counter")
+        tid = self._next_tid(cfg.esc_node_id, "EscStatus", corrupt)
         frames = _frames(msg, cfg.esc_node_id, tid, PRIORITY["status"])
         return self._corrupt(frames, corrupt, rng)
 
@@ -517,7 +519,7 @@ class DroneCanDeviceCodec(DeviceCodec):
         msg = uavcan.equipment.actuator.Status(
             actuator_id=cfg.actuator_ids[index - 1], position=angle, force=0.0, speed=0.0,
             power_rating_pct=0)
-        tid = self._next_tid(cfg.servo_node_id, "ActuatorStatus", corrupt == "counter")
+        tid = self._next_tid(cfg.servo_node_id, "ActuatorStatus", corrupt)
         frames = _frames(msg, cfg.servo_node_id, tid, PRIORITY["status"])
         return self._corrupt(frames, corrupt, rng)
 
@@ -549,7 +551,7 @@ class DroneCanDeviceCodec(DeviceCodec):
             msg = uavcan.protocol.NodeStatus(
                 uptime_sec=up, health=_NS.HEALTH_WARNING if code else _NS.HEALTH_OK,
                 mode=_NS.MODE_OPERATIONAL, sub_mode=0, vendor_specific_status_code=code)
-            out += _frames(msg, node, self._next_tid(node, "NodeStatus", False),
+            out += _frames(msg, node, self._next_tid(node, "NodeStatus", None),
                            PRIORITY["node_status"])
         return out
 
