@@ -11,7 +11,8 @@ Two command paths (``run.command_path``):
   the same objects and settings as the rig's driver and devices nodes
   (:class:`drivers.driver.ActuatorDriver` built by :func:`hil.node_driver.driver_config`, with
   ``rig.driver`` and ``rig.jitter``; :class:`drivers.devices.DeviceBank` built by
-  :func:`hil.node_devices.device_config`, with ``rig.devices``), frames passed in memory:
+  :func:`hil.node_devices.device_config`, with ``rig.devices``; both speaking
+  ``rig.driver.protocol``, by :func:`hil.node_driver.protocol_profile`), frames passed in memory:
   command -> ``poll`` -> frames -> ``DeviceBank.on_frame`` at their release time; each step
   the devices' status frames go back to ``ActuatorDriver.on_frame``, and the controller's
   anti-windup gets what the driver put on the wire, as in the rig. Time is simulated: a
@@ -172,7 +173,7 @@ def _run_driver(scn: Scenario) -> SimResult:
     """The ``driver`` command path (module docstring): the rig's driver and devices cores in
     simulated time, the plant integrated piecewise between their events."""
     from .node_devices import device_config
-    from .node_driver import driver_config
+    from .node_driver import driver_config, protocol_profile
 
     cp = scn.controller
     L = cp.period
@@ -188,15 +189,16 @@ def _run_driver(scn: Scenario) -> SimResult:
     s, act0 = initial_state(scn, refs[0])
     mem = initial_memory(cp, n0=act0.n, delta_s0=act0.delta_s, delta_r0=act0.delta_r)
     dcfg, jit = driver_config(scn)
-    drv = ActuatorDriver(dcfg, jitter=jit, initial=tuple(act0))
-    bank = DeviceBank(device_config(scn), seed=scn.seed, t0=0.0, initial=act0)
+    drv = ActuatorDriver(dcfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn))
+    bank = DeviceBank(device_config(scn), seed=scn.seed, t0=0.0, initial=act0,
+                      protocol=protocol_profile(scn))
     deliver = bank.on_frame
     to_driver = drv.on_frame
     bank_at = bank.actuators
 
     def poll(t: float) -> None:
         for fr in drv.poll(t):
-            deliver(t, fr.arbitration_id, fr.data)
+            deliver(t, fr.arbitration_id, fr.data, fr.is_extended_id)
 
     def integrate(s: tuple[float, ...], a: float, b: float) -> tuple[float, ...]:
         s = rk4_step(f, s, bank_at(a), bank_at(0.5 * (a + b)), bank_at(b), cur, b - a)
@@ -218,8 +220,8 @@ def _run_driver(scn: Scenario) -> SimResult:
             drv.set_limits(thruster=new_cfg.thruster, fins=new_cfg.fins)
             schedule.pop(0)
         # the devices' status frames of the step that ended at t (the rig's lockstep order)
-        for fid, data in bank.poll(t):
-            to_driver(t, fid, data)
+        for fr in bank.poll_frames(t):
+            to_driver(t, fr.arbitration_id, fr.data, fr.is_extended_id)
         ref = refs[k]
         meas = sensors.measure(t, s, cur)
         cmd, diag, mem = step(meas, ref, cp, mem, applied)

@@ -115,3 +115,16 @@ def test_scheduled_limit_reaches_the_driver():
     assert wn[t > 15.0].max() <= 1200.0 + 1e-9
     assert r.summary["driver"]["counters"]["limits.thruster.magnitude"] > 0
     assert math.isfinite(r.summary["table1_rms_m"]["total"])
+
+
+@pytest.mark.parametrize("esc,fins", [("dronecan", "dronecan"), ("vesc", "dbc")])
+def test_protocol_profiles_of_the_rig_run_in_process(esc, fins):
+    """rig.driver.protocol reaches both cores (29-bit ids for DroneCAN and VESC, passed with
+    their id kind); every status is heard, and tracking matches the DBC within 2 mm."""
+    prof = run(_scn(30.0, rig={"driver": {"protocol": {"esc": esc, "fins": fins}}}))
+    dbc = run(_scn(30.0))
+    c = prof.summary["driver"]["counters"]
+    assert prof.summary["driver"]["state"] == "active" and c["feedback.accepted"] == 5 * 301
+    assert prof.summary["devices"]["counters"]["rx.esc.commands"] == 301
+    a, b = prof.summary["table1_rms_m"]["total"], dbc.summary["table1_rms_m"]["total"]
+    assert abs(a - b) < 0.002
