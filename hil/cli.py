@@ -20,7 +20,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     from .scenario import load_scenario, parse_overrides
     from .sim import run
 
-    scn = load_scenario(args.scenario, parse_overrides(args.set or []))
+    scn = load_scenario(args.scenario, _with_params_file(args, parse_overrides(args.set or [])))
     res = run(scn)
     run_dir = make_run_dir(scn.output, scn.name, args.out)
     write_run(run_dir, scn.raw, res.summary, res.columns)
@@ -87,12 +87,33 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _with_params_file(args: argparse.Namespace, over: dict) -> dict:
+    """``--params FILE`` (a ``hil param dump``, or any scenario fragment) under ``--set``."""
+    path = getattr(args, "params", None)
+    if not path:
+        return over
+    import tomllib
+    from pathlib import Path
+
+    from .scenario import _merge_free
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"--params: no such file: {p}")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise UserError(f"--params {p}: {e}") from None
+    return _merge_free(data, over)
+
+
 def _rig_overrides(args: argparse.Namespace) -> dict:
-    """--set plus the Zenoh flags: --zenoh KEY=VALUE (JSON values) and --zenoh-config FILE."""
+    """--params and --set plus the Zenoh flags: --zenoh KEY=VALUE (JSON values) and
+    --zenoh-config FILE."""
     from .scenario import parse_overrides
     from .zsession import parse_zenoh_overrides
 
-    over = parse_overrides(args.set or [])
+    over = _with_params_file(args, parse_overrides(args.set or []))
     rig = over.setdefault("rig", {})
     if getattr(args, "zenoh", None):
         rig.setdefault("zenoh", {}).update(parse_zenoh_overrides(args.zenoh))
@@ -180,6 +201,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="scenario TOML file or built-in name (default: figure8)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario value, e.g. controller.beta_r=0.9 (repeatable)")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
     p.add_argument("--out", help="run directory (default: <run.output>/<name>-<time>)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
@@ -201,6 +224,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("node", choices=("plant", "controller", "driver", "devices"))
     p.add_argument("scenario", nargs="?", default="figure8")
     p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
     p.add_argument("--run-dir", help="directory for this node's logs, capture and counters")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     _add_zenoh_arguments(p)
@@ -211,6 +236,8 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("launch", help="run the four-process rig over Zenoh and CAN")
     p.add_argument("scenario", nargs="?", default="figure8")
     p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
     p.add_argument("--clock", choices=("lockstep", "wall"))
     p.add_argument("--time-scale", type=float, help="wall clock: simulated s per real s")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario)")
@@ -225,6 +252,8 @@ def _parser() -> argparse.ArgumentParser:
     add_status_parser(sub)
     from .can_cli import add_parser as add_can_parser
     add_can_parser(sub)
+    from .param_cli import add_parser as add_param_parser
+    add_param_parser(sub)
     from .vm_cli import add_parser as add_vm_parser
     add_vm_parser(sub)
     from .sweep_cli import add_parser as add_sweep_parser

@@ -72,6 +72,7 @@ class _Collector:
         self.command: dict[int, dict] = {}
         self.applied: dict[int, dict] = {}
         self.diag: dict[str, dict] = {}
+        self.params: list[dict] = []  # parameter events, accepted and refused
         self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
         self.clock_stop = False
         self.last_t = 0.0
@@ -122,6 +123,8 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
                 col.applied[msg["k"]] = msg
             elif t.message == "diag":
                 col.diag[msg["node"]] = msg
+            elif t.message == "param_event":
+                col.params.append(msg)
             elif t.message == "clock" and msg["stop"]:
                 col.clock_stop = True
 
@@ -362,6 +365,10 @@ def _summary(scn: Any, col: _Collector, dec: TopicDecoder, reports: dict[str, No
         "controller_reaction_s": pct("controller", "reaction_nav_to_command_s"),
     }
     out["node_counters"] = {n: d["counters"] for n, d in col.diag.items()}
+    out["param_changes"] = [{k: e[k] for k in ("t", "k", "node", "who", "source", "outcome",
+                                               "version", "old", "new", "refused")}
+                            for e in sorted(col.params, key=lambda e: (e["k"], e["node"],
+                                                                       e["version"]))]
     sim_t = float(cols["t"][-1]) if ks else 0.0
     out["timing"] = {"wall_time_s": wall, "real_time_factor": sim_t / wall if wall else None}
     return out

@@ -32,7 +32,8 @@ class MessageError(ValueError):
 class Field:
     name: str
     kind: str  # "f" float (NaN allowed = not available), "F" finite float, "i" int, "b" bool,
-    #            "s" str, "m" map str -> number, "l" list of floats
+    #            "s" str, "m" map str -> number, "l" list of floats,
+    #            "v" map str -> scalar (number, bool, str or nil: parameter values)
     unit: str = ""
     doc: str = ""
 
@@ -52,7 +53,9 @@ class MessageType:
         types = {"f": {"type": ["number", "null"]}, "F": {"type": "number"},
                  "i": {"type": "integer"}, "b": {"type": "boolean"}, "s": {"type": "string"},
                  "m": {"type": "object", "additionalProperties": {"type": "number"}},
-                 "l": {"type": "array", "items": {"type": ["number", "null"]}}}
+                 "l": {"type": "array", "items": {"type": ["number", "null"]}},
+                 "v": {"type": "object", "additionalProperties": {
+                     "type": ["number", "string", "boolean", "null"]}}}
         props = {}
         for f in self.fields:
             p = dict(types[f.kind])
@@ -125,10 +128,22 @@ MESSAGES: dict[str, MessageType] = {m.name: m for m in (
         _f("counters", "", "drop, limit and error counters", "m"),
         _f("stats", "", "rates, latencies, loads", "m")),
         "Node diagnostics, published about once a second."),
+    MessageType("param_event", 1, (
+        _f("t", "s", "simulated time from which the change acts", "F"),
+        _f("k", "", "control step from which the change acts", "i"),
+        _f("node", "", "", "s"), _f("who", "", "the client's name for itself", "s"),
+        _f("source", "", "live | schedule | load", "s"),
+        _f("outcome", "", "accepted | refused", "s"),
+        _f("version", "", "parameter version after the set", "i"),
+        _f("old", "", "values before, of the names set", "v"),
+        _f("new", "", "values set", "v"),
+        _f("refused", "", "reason per refused name", "v"),
+        _f("values", "", "every parameter after the set", "v")),
+        "A parameter set, accepted or refused (the audit trail)."),
 )}
 
 _TYPES = {"f": (float, int), "F": (float, int), "i": (int,), "b": (bool,), "s": (str,),
-          "m": (dict,), "l": (list, tuple)}
+          "m": (dict,), "l": (list, tuple), "v": (dict,)}
 
 
 def encode(name: str, values: Mapping[str, Any] | None = None, /, **kw: Any) -> bytes:
@@ -165,6 +180,9 @@ def _check(mt: MessageType, f: Field, v: Any) -> Any:
         if not all(isinstance(k, str) and isinstance(x, (int, float)) and not isinstance(x, bool)
                    for k, x in v.items()):
             raise MessageError(f"{mt.name}.{f.name}: expected a map of str -> number")
+    if f.kind == "v" and not all(isinstance(k, str) and (x is None or isinstance(
+            x, (int, float, str, bool))) for k, x in v.items()):
+        raise MessageError(f"{mt.name}.{f.name}: expected a map of str -> scalar")
     if f.kind == "l" and not all(isinstance(x, (int, float)) and not isinstance(x, bool)
                                  for x in v):
         raise MessageError(f"{mt.name}.{f.name}: expected a list of numbers")

@@ -19,6 +19,8 @@ from controller.tde import Command, initial_memory, step
 from plant.sensors import Measurement
 
 from .node import Node, RigClock, install_stop_handlers, percentiles as _percentiles
+from .param_service import ParamServer, ScheduledSets
+from .params import controller_table
 from .sim import initial_state
 
 __all__ = ["run_controller", "APPLIED_WAIT"]
@@ -41,17 +43,25 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
     lock = threading.Condition()
     box: dict[str, Any] = {
         "mem": initial_memory(cp, n0=act0.n, delta_s0=act0.delta_s, delta_r0=act0.delta_r),
-        "applied": None, "applied_k": -1, "nav": None, "last_k": -1, "steps": 0,
+        "applied": None, "applied_k": -1, "nav": None, "last_k": -1, "steps": 0, "cp": cp,
     }
+    L = cp.period
     clock = RigClock(rig.time_scale)
     lockstep = rig.clock == "lockstep"
     reaction: list[float] = []
     with Node("controller", rig) as node:
         install_stop_handlers(node.stop)
+        # live parameters: a set lands under the step lock, i.e. between two steps, and acts
+        # from the next one; scheduled changes take the same path at their step
+        params = ParamServer(node, controller_table(cp, lambda obj, _: box.__setitem__("cp", obj)),
+                             lock, lambda: (box["last_k"] + 1, (box["last_k"] + 1) * L))
+        schedule = ScheduledSets(scn, "controller")
 
         def control(nav: dict[str, Any]) -> None:
             meas = Measurement(*(nav[k] for k in _MEAS))
             k = nav["k"]
+            for changes in schedule.due(nav["t"]):
+                params.apply(changes, "schedule", "schedule")
             with lock:
                 if lockstep and box["last_k"] >= 0:
                     # deterministic anti-windup: the driver's answer to our last command
@@ -60,7 +70,7 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                                          or node.stop.is_set(), timeout=APPLIED_WAIT):
                         node.count("lockstep.applied_timeouts")
                 applied = box["applied"] if box["applied_k"] == box["last_k"] >= 0 else None
-                cmd, diag, mem = step(meas, ref.desired(nav["t"]), cp, box["mem"], applied)
+                cmd, diag, mem = step(meas, ref.desired(nav["t"]), box["cp"], box["mem"], applied)
                 box["mem"] = mem
                 box["last_k"] = k
                 box["steps"] += 1
@@ -95,4 +105,5 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                 node.publish_diag(clock.now())
                 next_diag = time.monotonic() + 1.0
             node.stop.wait(0.05)
+        params.close()
     return 0

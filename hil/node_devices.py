@@ -16,6 +16,8 @@ from drivers.devices import DeviceBank, DeviceConfig
 
 from .canbus import BusConfig, open_bus
 from .node import Node, RigClock, install_stop_handlers
+from .param_service import ParamServer, ScheduledSets
+from .params import devices_table
 from .sim import initial_state
 
 __all__ = ["run_devices", "device_config"]
@@ -43,6 +45,34 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
     bank_t = 0.0  # lockstep: the time the devices have run to
     with bus, Node("devices", rig) as node:
         install_stop_handlers(node.stop)
+        # live fault modes: a set is queued and installed between two steps by this loop
+        # (lockstep: before the first command frame of a step, or after its heartbeat)
+        plock = threading.RLock()
+        pend: dict[str, Any] = {"faults": None, "in_step": False}
+
+        def commit(obj: Any, changed: dict) -> None:
+            devs = {name.split(".")[0] for name in changed}
+            pend["faults"] = {**(pend["faults"] or {}), **{d: obj[d] for d in devs}}
+
+        def where() -> tuple[int, float]:
+            if lockstep:
+                k = last_hb_k + (2 if pend["in_step"] else 1)
+                return k, k * period
+            return -1, clock.now()
+
+        params = ParamServer(node, devices_table(bank.config, commit), plock, where)
+        schedule = ScheduledSets(scn, "devices")
+
+        def install(t: float) -> None:
+            with plock:
+                faults, pend["faults"] = pend["faults"], None
+            for dev, spec in (faults or {}).items():
+                kw = {f: getattr(spec, f) for f in ("delay", "corrupt", "prob", "ramp", "silent")
+                      if getattr(spec, f) != getattr(type(spec)(), f)}
+                try:
+                    bank.set_fault(dev, spec.mode, t=t, **kw)
+                except Exception:
+                    node.count("param.install_errors")
 
         def on_clock(msg: dict[str, Any]) -> None:
             with lock:
@@ -58,9 +88,15 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
             if t_end is not None and time.monotonic() >= t_end:
                 break
             if lockstep:
+                if not pend["in_step"]:
+                    for changes in schedule.due((last_hb_k + 1) * period):
+                        params.apply(changes, "schedule", "schedule")
+                    install(bank_t)
                 f = bus.recv(0.05)
                 if f is not None and not bank.is_step_mark(f.arbitration_id, f.data,
                                                            f.is_extended_id):
+                    with plock:
+                        pend["in_step"] = True
                     bank.on_frame(bank_t, f.arbitration_id, f.data,
                                   f.is_extended_id)  # acts from t_k
                 elif f is not None:
@@ -78,9 +114,14 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                             bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
                     else:
                         node.count("lockstep.heartbeat_without_tick")
+                    with plock:
+                        pend["in_step"] = False
                 now = bank_t
             else:
                 now = clock.now()
+                for changes in schedule.due(now):
+                    params.apply(changes, "schedule", "schedule")
+                install(now)
                 wait = max(0.0, min(bank.next_deadline() - now, 0.01)) / rig.time_scale
                 f = bus.recv(wait)
                 now = clock.now()
@@ -94,4 +135,5 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                 node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
                 node.publish_diag(now)
                 next_diag = time.monotonic() + 1.0
+        params.close()
     return 0

@@ -30,6 +30,8 @@ from drivers.protocol import Profile, make_profile
 
 from .canbus import BusConfig, CaptureWriter, open_bus
 from .node import Node, RigClock, install_stop_handlers, percentiles as _percentiles
+from .param_service import ParamServer, ScheduledSets
+from .params import driver_table
 from .sim import initial_state
 
 __all__ = ["run_driver", "driver_config", "protocol_profile", "COMMAND_WAIT",
@@ -60,7 +62,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     _, act0 = initial_state(scn, scn.reference.desired(0.0))
     drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn))
     status_ids = {0, 1, 2, 3, 4}  # devices (ESC, FIN1..4) heard from in a lockstep step
-    lock = threading.Lock()
+    lock = threading.RLock()  # re-entered by a scheduled parameter set inside a step
     lockstep = rig.clock == "lockstep"
     clock = RigClock(rig.time_scale)
     # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
@@ -70,8 +72,25 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     with bus, Node("driver", rig) as node:
         install_stop_handlers(node.stop)
         st: dict[str, Any] = {"last_fb": -math.inf, "tick": None, "cmd": {}, "seen": set(),
-                              "wait_status": False, "step_t": 0.0}
+                              "wait_status": False, "step_t": 0.0, "next_k": 0}
         cv = threading.Condition(lock)
+
+        def commit(obj: Any, _changed: dict) -> None:
+            new_cfg, new_jit = obj
+            drv.set_limits(new_cfg.thruster, new_cfg.fins)
+            drv.set_jitter(new_jit)
+
+        def where() -> tuple[int, float]:
+            k = st["next_k"]
+            return k, (k * scn.controller.period if lockstep else clock.now())
+
+        # live parameters: limits and jitter act from the next command on
+        params = ParamServer(node, driver_table(cfg, jit, commit), lock, where)
+        schedule = ScheduledSets(scn, "driver")
+
+        def scheduled(t: float) -> None:
+            for changes in schedule.due(t):
+                params.apply(changes, "schedule", "schedule")
 
         def send(frames: list, t_nav_pub: float | None = None) -> None:
             # the heartbeat goes last: in lockstep it tells the devices the step is complete
@@ -99,7 +118,9 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                     cv.notify_all()
                 return
             with lock:
+                scheduled(msg["t"])
                 frames = apply(clock.now(), msg)
+                st["next_k"] = msg["k"] + 1
                 node.state = drv.state_name
             send(frames, msg["t_nav_pub"])
 
@@ -146,7 +167,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                     break
                 if lockstep:
                     done_k = _lockstep_step(node, cv, st, drv, apply, send, done_k, status_ids,
-                                            scn.controller.period)
+                                            scn.controller.period, scheduled)
                 else:
                     now = clock.now()
                     with lock:
@@ -166,6 +187,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
         finally:
             node.stop.set()
             rx.join(timeout=1.0)
+            params.close()
             if capture:
                 capture.close()
             if run_dir:
@@ -178,7 +200,8 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
 
 
 def _lockstep_step(node: Node, cv: threading.Condition, st: dict, drv: ActuatorDriver,
-                   apply: Any, send: Any, done_k: int, status_ids: set, period: float) -> int:
+                   apply: Any, send: Any, done_k: int, status_ids: set, period: float,
+                   scheduled: Any) -> int:
     """One lockstep step; returns the step index handled (or done_k if none was due).
 
     A step starts with its command (which carries k and t: no need to wait for the clock)
@@ -204,7 +227,9 @@ def _lockstep_step(node: Node, cv: threading.Condition, st: dict, drv: ActuatorD
                 node.count("lockstep.command_timeouts")
         for old in [j for j in st["cmd"] if j < k]:
             st["cmd"].pop(old)
+        scheduled(t)  # the step's scheduled changes, then its command
         frames = drv.poll(t) if msg is None else apply(t, msg)
+        st["next_k"] = k + 1
         st["seen"] = set()
         st["wait_status"] = True
         st["step_t"] = t

@@ -23,6 +23,8 @@ from plant.dynamics import make_derivatives, rk4_step
 from plant.sensors import Sensors
 
 from .node import Node, RigClock, install_stop_handlers, percentiles
+from .param_service import ParamServer, ScheduledSets
+from .params import plant_table
 from .sim import initial_state
 
 __all__ = ["run_plant", "LOCKSTEP_TIMEOUT"]
@@ -57,6 +59,12 @@ def run_plant(scn: Any, run_dir: Path | None = None, duration: float | None = No
     box: dict[str, Any] = {"fb": None}
     with Node("plant", rig) as node:
         install_stop_handlers(node.stop)
+        # live parameters (current, sensor noise): installed at the start of a step
+        plock = threading.Lock()
+        pbox: dict[str, Any] = {"k": 0}
+        table = plant_table(scn)
+        params = ParamServer(node, table, plock, lambda: (pbox["k"], pbox["k"] * L))
+        schedule = ScheduledSets(scn, "plant")
 
         def on_feedback(msg: dict[str, Any]) -> None:
             if not all(math.isfinite(msg[k]) for k in ("n", "delta_s", "delta_r")):
@@ -83,6 +91,11 @@ def run_plant(scn: Any, run_dir: Path | None = None, duration: float | None = No
             if not lockstep:
                 clock.sleep_until(t, node.stop)
                 lateness.append((clock.now() - t) / rig.time_scale)
+            for changes in schedule.due(t):
+                params.apply(changes, "schedule", "schedule")
+            with plock:  # a set from now on acts from step k + 1
+                cur, sensors.cfg = table.obj
+                pbox["k"] = k + 1
             meas = sensors.measure(t, s, cur)
             last = k == K - 1
             # the critical path first (nav -> controller -> driver); truth is for the recorder
@@ -129,6 +142,7 @@ def run_plant(scn: Any, run_dir: Path | None = None, duration: float | None = No
                 node.publish_diag(t)
         node.stats.update({"lockstep_timeouts": timeouts})
         node.publish_diag(K * L)
+        params.close()
     return 0
 
 

@@ -23,6 +23,8 @@ from plant.actuators import ActuatorParams, ActuatorParamsError
 from plant.sensors import SensorConfig, SensorConfigError
 from plant.vehicle import Vehicle, VehicleError, load_vehicle
 
+from .params import ParamError
+
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_scenarios", "resolve_path",
            "parse_overrides", "DEFAULTS", "COMMAND_PATHS"]
 
@@ -64,8 +66,6 @@ DEFAULTS: dict[str, dict[str, Any]] = {
             "zenoh_host": "127.0.0.1", "zenoh_config": "", "zenoh": {}, "can": {},
             "driver": {}, "jitter": {}, "devices": {}, "capture": True},
 }
-# what a scheduled change may touch (the rest needs a restart)
-SCHEDULABLE = ("controller", "limits", "current")
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("rig", "zenoh"), ("rig", "can"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
 
@@ -89,6 +89,8 @@ class Scenario:
     inertia_true: dict[str, float] = field(default_factory=dict)
     # (t, Scenario in force from t on), sorted by t
     schedule: tuple[tuple[float, "Scenario"], ...] = ()
+    # the same changes as flat scenario keys, for the rig's parameter tables
+    schedule_sets: tuple[tuple[float, dict[str, Any]], ...] = ()
     rig: Any = None  # hil.node.RigConfig
     command_path: str = "direct"  # hil sim: COMMAND_PATHS
 
@@ -156,6 +158,17 @@ def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = (
     return out
 
 
+def _merge_free(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Deep merge of two override trees (no key checks: load_scenario checks the result)."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge_free(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
 def _num(d: dict[str, Any], key: str, where: str, positive: bool = False) -> float:
     v = d[key]
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -182,33 +195,63 @@ def load_scenario(name_or_path: str | Path | dict[str, Any],
         cfg = _merge(cfg, overrides)
     try:
         scn = _build(cfg, source)
-        return replace(scn, schedule=_schedule(cfg, source))
+        schedule, sets = _schedule(cfg, source)
+        return replace(scn, schedule=schedule, schedule_sets=sets)
     except (VehicleError, ControllerConfigError, GainsError, UnstableGains, LimitConfigError,
-            ActuatorParamsError, SensorConfigError) as e:
+            ActuatorParamsError, SensorConfigError, ParamError) as e:
         raise ScenarioError(str(e)) from None
     except (TypeError, KeyError) as e:
         raise ScenarioError(f"invalid scenario value: {e}") from None
 
 
-def _schedule(cfg: dict[str, Any], source: str) -> tuple[tuple[float, Scenario], ...]:
-    """Each scheduled change is validated now, by building the scenario it leads to."""
+def _schedule(cfg: dict[str, Any], source: str
+              ) -> tuple[tuple[tuple[float, Scenario], ...], tuple[tuple[float, dict[str, Any]], ...]]:
+    """Each scheduled change is validated now, by building the scenario it leads to. Returns
+    (t, scenario in force from t) and (t, the change as flat scenario keys) — the rig's nodes
+    apply the latter through their parameter tables (hil/params.py), as a live set."""
+    from .params import flatten, scenario_changes
+
     events = cfg["schedule"]
     if not isinstance(events, list):
         raise ScenarioError("schedule must be a list of tables ([[schedule]])")
     out = []
+    sets = []
     current = cfg
     for i, ev in enumerate(sorted(events, key=lambda e: e.get("t", 0.0) if isinstance(e, dict) else 0)):
         if not isinstance(ev, dict) or set(ev) != {"t", "set"} or not isinstance(ev["set"], dict):
             raise ScenarioError(f"schedule[{i}] must have exactly t = <s> and set = {{...}}")
         t = _num(ev, "t", f"schedule[{i}]")
         over = parse_overrides([f"{k}={_toml_literal(v)}" for k, v in ev["set"].items()])
-        bad = [k for k in over if k not in SCHEDULABLE]
-        if bad:
-            raise ScenarioError(f"schedule[{i}]: {', '.join(bad)} cannot change during a run "
-                                f"(schedulable: {', '.join(SCHEDULABLE)})")
+        flat = flatten(over)
+        per_node, unknown = scenario_changes(flat)
+        if unknown:
+            raise ScenarioError(f"schedule[{i}]: {', '.join(unknown)} cannot change during a "
+                                f"run (schedulable: the next_step parameters of `hil param list`, "
+                                f"by their scenario keys)")
         current = _merge(current, over)
-        out.append((t, _build(current, source)))
-    return tuple(out)
+        scn_t = _build(current, source)
+        for node, changes in per_node.items():  # refused now, not mid-run
+            res = _node_table(node, scn_t).set(changes)
+            if not res.accepted:
+                why = "; ".join(f"{k}: {v}" for k, v in res.refused.items())
+                raise ScenarioError(f"schedule[{i}]: {why}")
+        out.append((t, scn_t))
+        sets.append((t, flat))
+    return tuple(out), tuple(sets)
+
+
+def _node_table(node: str, scn: "Scenario") -> Any:
+    from . import params
+
+    if node == "controller":
+        return params.controller_table(scn.controller)
+    if node == "plant":
+        return params.plant_table(scn)
+    if node == "driver":
+        from .node_driver import driver_config
+        return params.driver_table(*driver_config(scn))
+    from .node_devices import device_config
+    return params.devices_table(device_config(scn))
 
 
 def _toml_literal(v: Any) -> str:

@@ -179,7 +179,8 @@ class Monitor:
                     "messages_total": self._count[label], "nominal_hz": t.rate_hz,
                     "expected_hz": None if speed_used is None else t.rate_hz * speed_used,
                     "age_s": age, "stale_after_s": t.stale_after,
-                    "stale": age is None or age > t.stale_after,
+                    # an event topic (rate 0, e.g. parameter sets) is never stale
+                    "stale": t.rate_hz > 0 and (age is None or age > t.stale_after),
                     "decode_errors": self.decoder.errors.get(label, 0),
                     "last_decode_error": self.decoder.last_error.get(label, ""),
                 }

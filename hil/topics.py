@@ -1,6 +1,7 @@
 """One registry of the rig's topics as data: key expression, message type, rate.
 
-Keys are ``hil/<vehicle>/<node>/<topic>``; liveliness tokens ``hil/<vehicle>/alive/<node>``.
+Keys are ``hil/<vehicle>/<node>/<topic>``; liveliness tokens ``hil/<vehicle>/alive/<node>``;
+parameter services (queries) ``hil/<vehicle>/param/<node>[/<name>]`` (hil/param_service.py).
 Staleness thresholds derive from the rates here, so no consumer hard-codes its own.
 """
 
@@ -8,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["Topic", "TOPICS", "NODES", "key", "alive_key", "topic", "stale_after"]
+__all__ = ["Topic", "TOPICS", "NODES", "key", "alive_key", "param_key", "topic", "stale_after"]
 
 NODES = ("plant", "controller", "driver", "devices")
 
@@ -27,8 +28,9 @@ class Topic:
 
     @property
     def stale_after(self) -> float:
-        """Seconds without a message after which the topic counts as stale."""
-        return self.stale_periods / self.rate_hz
+        """Seconds without a message after which the topic counts as stale (never, for an
+        event topic: rate 0)."""
+        return self.stale_periods / self.rate_hz if self.rate_hz > 0 else float("inf")
 
 
 TOPICS: tuple[Topic, ...] = (
@@ -41,6 +43,8 @@ TOPICS: tuple[Topic, ...] = (
           stale_periods=10.0),
     *(Topic(n, "diag", "diag", 1.0, f"{n} diagnostics and counters", stale_periods=5.0)
       for n in NODES),
+    *(Topic(n, "param", "param_event", 0.0, f"{n} parameter sets, accepted or refused "
+            "(event topic)") for n in NODES),
 )
 _BY = {(t.node, t.name): t for t in TOPICS}
 
@@ -55,6 +59,10 @@ def key(vehicle: str, node: str, name: str) -> str:
 
 def alive_key(vehicle: str, node: str = "*") -> str:
     return f"hil/{vehicle}/alive/{node}"
+
+
+def param_key(vehicle: str, node: str = "*") -> str:
+    return f"hil/{vehicle}/param/{node}"
 
 
 def stale_after(node: str, name: str) -> float:

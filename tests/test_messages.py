@@ -13,7 +13,9 @@ def sample_values(name):
     vals = {}
     for f in MESSAGES[name].fields:
         vals[f.name] = {"f": 1.5, "F": 2.0, "i": 3, "b": True, "s": "ok", "m": {"a": 1},
-                        "l": [0.1, 0.2, 0.3, 0.4]}[f.kind]
+                        "l": [0.1, 0.2, 0.3, 0.4],
+                        "v": {"K_y": 0.3, "window": 64, "sign": "forbid", "anti_windup": True,
+                              "n_max": None}}[f.kind]
     return vals
 
 
@@ -51,6 +53,16 @@ def test_bad_payloads_rejected(payload, match):
 def test_decoder_never_raises_on_garbage(data):
     d = TopicDecoder()
     assert d("t", "command", data) is None or isinstance(d("t", "command", data), dict)
+
+
+@pytest.mark.parametrize("bad,match", [({"a": [1]}, "param_event.new"),
+                                       ({"a": {"b": 1}}, "param_event.new"),
+                                       ({1: 2.0}, "not msgpack")])
+def test_value_maps_take_only_scalars(bad, match):
+    v = sample_values("param_event")
+    v["new"] = bad
+    with pytest.raises(MessageError, match=match):
+        decode("param_event", msgpack.packb(["param_event", 1] + list(v.values())))
 
 
 def test_topic_decoder_counts_per_topic():
