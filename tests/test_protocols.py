@@ -358,6 +358,24 @@ def test_vesc_device_emulation_and_corruption():
     assert abs(drv.feedback(3.0).n - 1200.0) < 5.0
 
 
+def test_vesc_emulated_device_ignores_foreign_ids_and_bad_commands():
+    bank = DeviceBank(protocol={"esc": "vesc", "vesc": {"controller_id": 9, "pole_pairs": 4}},
+                      seed=1, t0=0.0)
+    assert bank.on_frame(0.1, (3 << 8) | 8, pack_set_rpm(4000), True) is None  # another VESC
+    assert bank.on_frame(0.1, (3 << 8) | 9, b"\x00\x10", True) is None  # too short
+    assert bank.on_frame(0.1, (0 << 8) | 9, bytes(4), True) is None  # duty: not emulated
+    assert bank.on_frame(0.1, (3 << 8) | 9, pack_set_rpm(4000), False) is None  # standard id
+    assert bank.snapshot().esc.setpoint == 0.0
+    c = bank.counters
+    assert (c["rx.vesc.foreign_id"], c["rx.vesc.bad_length"], c["rx.vesc.unsupported"]) == (1, 1, 1)
+    assert bank.on_frame(0.2, (3 << 8) | 9, pack_set_rpm(4000), True) == "esc"
+    assert bank.snapshot().esc.setpoint == 1000.0  # 4000 ERPM / 4 pole pairs
+    assert bank.on_frame(0.3, (3 << 8) | 255, pack_set_rpm(-2000), True) == "esc"  # broadcast
+    assert bank.snapshot().esc.setpoint == -500.0
+    assert bank.on_frame(0.4, (2 << 8) | 9, pack_set_current_brake(5.0), True) == "esc"
+    assert bank.snapshot().esc.setpoint == 0.0
+
+
 # --------------------------------------------------------------------------- limits
 
 
