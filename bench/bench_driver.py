@@ -111,7 +111,8 @@ def encode_cases(slow: bool) -> dict[str, Callable[[], Callable[[], object]]]:
 def driver(slow: bool, jitter: dict | None = None) -> ActuatorDriver:
     d = ActuatorDriver(jitter=jitter)
     if slow:
-        d._enc = cantools_codec(FrameEncoder)  # type: ignore[assignment]
+        # the DBC profile's one codec (drivers/proto_dbc.py) encodes for every device
+        d._esc_codec.enc = cantools_codec(FrameEncoder)  # type: ignore[attr-defined]
     return d
 
 
@@ -148,7 +149,7 @@ def bank_case(slow: bool, number: int):
     def make():
         bank = DeviceBank(DeviceConfig(watchdog_timeout=1e6), t0=0.0)
         if slow:
-            bank._enc = cantools_codec(FrameEncoder)  # type: ignore[assignment]
+            bank._by_dev[0].enc = cantools_codec(FrameEncoder)  # type: ignore[attr-defined]
         e = FrameEncoder()
         bank.on_frame(0.0, *e.encode_esc_command(1200.0, True))
         for i in (1, 2, 3, 4):
