@@ -254,6 +254,8 @@ def _parser() -> argparse.ArgumentParser:
     add_can_parser(sub)
     from .param_cli import add_parser as add_param_parser
     add_param_parser(sub)
+    from .secure import add_parser as add_secure_parser
+    add_secure_parser(sub)
     from .vm_cli import add_parser as add_vm_parser
     add_vm_parser(sub)
     from .sweep_cli import add_parser as add_sweep_parser

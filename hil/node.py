@@ -41,6 +41,7 @@ class RigConfig:
     jitter: Mapping[str, Any] = field(default_factory=dict)  # drivers.jitter.JitterConfig
     devices: Mapping[str, Any] = field(default_factory=dict)  # drivers.devices.DeviceConfig
     capture: bool = True  # write the CAN frames of the run to can.log
+    secure: str = ""  # a secure-profile directory (hil secure init): auth + param ACL
 
     def __post_init__(self) -> None:
         if not self.vehicle or "/" in self.vehicle or "*" in self.vehicle:
@@ -53,6 +54,8 @@ class RigConfig:
             if not isinstance(getattr(self, k), Mapping):
                 raise RigConfigError(f"rig.{k} must be a table (e.g. rig.{k}.KEY=VALUE), got "
                                      f"{getattr(self, k)!r}")
+        if not isinstance(self.secure, str):
+            raise RigConfigError(f"rig.secure must be a directory path, got {self.secure!r}")
         if not (isinstance(self.zenoh_port, int) and 1024 <= self.zenoh_port <= 65535 - 8):
             raise RigConfigError(f"rig.zenoh_port must be a port number, got {self.zenoh_port!r}")
 
@@ -111,7 +114,12 @@ class Node:
         eps = rig.endpoints()
         mine = [eps[name]] if (listen and name in eps) else []
         others = [e for n, e in eps.items() if n != name]
-        self.session = open_session(mine, others, rig.zenoh_config or None, rig.zenoh)
+        over = dict(rig.zenoh)
+        if rig.secure and (name in NODES or name == "launcher"):
+            from .secure import node_overrides  # what the scenario's zenoh keys say wins
+
+            over = {**node_overrides(rig.secure, rig.vehicle, listening=bool(mine)), **over}
+        self.session = open_session(mine, others, rig.zenoh_config or None, over)
         self.stop = threading.Event()
         self.decoder = TopicDecoder()
         self.counters: dict[str, float] = {}

@@ -34,6 +34,11 @@ def _rig(args: argparse.Namespace) -> Any:
     rig = scn.rig
     if args.vehicle:
         rig = replace(rig, vehicle=args.vehicle)
+    from .secure import client_overrides
+
+    auth = client_overrides(args.credentials, args.user)
+    if auth:
+        rig = replace(rig, zenoh={**auth, **dict(rig.zenoh)})
     return rig
 
 
@@ -296,6 +301,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="watch: stop after this many seconds")
     p.add_argument("-o", "--output", help="dump: write to this file")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--credentials", metavar="FILE",
+                   help="secure profile: a file with this user's `user:password` line "
+                        "(default: $HIL_ZENOH_USER / $HIL_ZENOH_PASSWORD)")
+    p.add_argument("--user", help="secure profile: the user (password in $HIL_ZENOH_PASSWORD)")
     _add_zenoh_arguments(p)
     p.set_defaults(func=cmd_param)
     return p

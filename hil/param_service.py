@@ -205,16 +205,37 @@ class ParamClient:
                 return False
             time.sleep(0.05)
 
-    def _unreachable(self, what: str) -> ParamServiceError:
+    def alive(self) -> set[str]:
+        """Nodes whose liveliness token this session sees."""
+        from .topics import alive_key
+
+        out = set()
+        try:
+            for reply in self.node.session.liveliness().get(alive_key(self.vehicle, "*"),
+                                                            timeout=min(self.timeout, 1.0)):
+                try:
+                    out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                except Exception:
+                    pass
+        except Exception:
+            pass
+        return out
+
+    def _unreachable(self, what: str, node: str | None = None) -> ParamServiceError:
         if not self.connected(0.0):
             return ParamServiceError(
                 f"{what}: no rig node reachable at {self._endpoints} — the rig is not running "
                 f"there, or it refused this session (secure profile: check the user and "
                 f"password, e.g. HIL_ZENOH_USER / HIL_ZENOH_PASSWORD or --credentials)")
+        alive = self.alive()
+        if (node is None and alive) or (node is not None and node in alive):
+            return ParamServiceError(
+                f"{what}: NOT ALLOWED — {node or 'the rig'} is running (its liveliness token "
+                f"is seen) but did not answer: access control denies this user parameter "
+                f"queries and sets (secure profile: only the tuning user may)")
         return ParamServiceError(
-            f"{what}: connected to the rig, but no answer — that node is not running, or "
-            f"access control denies this user parameter queries (secure profile: only the "
-            f"tuning user may read or set parameters)")
+            f"{what}: connected to the rig, but {node or 'no node'} is not running "
+            f"(live: {', '.join(sorted(alive)) or 'none'})")
 
     def query(self, key: str, op: str = "get", payload: dict[str, Any] | None = None,
               params: Mapping[str, str] | None = None) -> list[dict[str, Any]]:
@@ -250,14 +271,14 @@ class ParamClient:
         params = {"names": ",".join(names)} if names else None
         replies = self.query(key, "get", params=params)
         if not replies:
-            raise self._unreachable(f"get {key}")
+            raise self._unreachable(f"get {key}", node)
         return {r["node"]: r for r in replies}
 
     def describe(self, node: str | None = None) -> dict[str, dict[str, Any]]:
         key = param_key(self.vehicle, node or "*")
         replies = self.query(key, "describe")
         if not replies:
-            raise self._unreachable(f"describe {key}")
+            raise self._unreachable(f"describe {key}", node)
         return {r["node"]: r for r in replies}
 
     def set(self, node: str, values: Mapping[str, Any], expect_version: int | None = None
@@ -266,7 +287,7 @@ class ParamClient:
         replies = self.query(key, "set", {"values": dict(values), "expect_version":
                                           expect_version, "who": self.who})
         if not replies:
-            raise self._unreachable(f"set {key}")
+            raise self._unreachable(f"set {key}", node)
         return replies[0]
 
     def watch(self, callback: Callable[[dict[str, Any]], None], node: str = "*") -> Any:

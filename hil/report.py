@@ -21,13 +21,42 @@ def _plt():
     return plt
 
 
+def _changes(run_dir: Path) -> list[tuple[float, str]]:
+    """(t, label) of each accepted parameter change of the run (summary ``param_changes``)."""
+    import json
+
+    p = run_dir / "summary.json"
+    try:
+        events = json.loads(p.read_text()).get("param_changes") or []
+    except (OSError, ValueError):
+        return []
+    out = []
+    for e in events:
+        if e.get("outcome") != "accepted" or not isinstance(e.get("t"), (int, float)):
+            continue
+        names = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                          for k, v in (e.get("new") or {}).items())
+        out.append((float(e["t"]), f"{e.get('node', '?')}: {names}"[:60]))
+    return out
+
+
 def write_report(run_dir: str | Path) -> list[Path]:
-    """Write path3d, positions, errors, responses and actuators PNGs; return their paths."""
+    """Write path3d, positions, errors, responses and actuators PNGs; return their paths.
+    Accepted parameter changes (live or scheduled) are marked on the time plots."""
     run_dir = Path(run_dir)
     c = read_timeseries(run_dir)
     plt = _plt()
     t = c["t"]
     out: list[Path] = []
+    changes = _changes(run_dir)
+
+    def mark(axs) -> None:
+        for i, a in enumerate(axs):
+            for tc, label in changes:
+                a.axvline(tc, color="C2", lw=0.8, ls=":")
+                if i == 0:
+                    a.annotate(label, (tc, 1.0), xycoords=("data", "axes fraction"),
+                               rotation=90, va="top", ha="right", fontsize=6, color="C2")
 
     def save(fig, name: str) -> None:
         p = run_dir / f"{name}.png"
@@ -56,6 +85,7 @@ def write_report(run_dir: str | Path) -> list[Path]:
         a.grid(alpha=0.3)
     axs[0].legend(loc="upper right")
     axs[-1].set_xlabel("t [s]")
+    mark(axs)
     save(fig, "positions")
 
     e = path_frame_errors(c)
@@ -69,6 +99,7 @@ def write_report(run_dir: str | Path) -> list[Path]:
     axs[3].grid(alpha=0.3)
     axs[-1].set_xlabel("t [s]")
     axs[0].set_title(table1_row(m), fontsize=8)
+    mark(axs)
     save(fig, "errors")
 
     deg = 180 / np.pi
@@ -84,6 +115,7 @@ def write_report(run_dir: str | Path) -> list[Path]:
             a.grid(alpha=0.3)
         axs[0].legend(loc="upper right")
         axs[-1].set_xlabel("t [s]")
+        mark(axs)
         save(fig, name)
 
     pairs("responses", (("u", "u [m/s]", 1.0), ("theta", "theta [deg]", deg),

@@ -64,7 +64,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # the multi-process rig (hil launch / hil node); see hil/node.py RigConfig
     "rig": {"vehicle": "auv1", "clock": "lockstep", "time_scale": 1.0, "zenoh_port": 7450,
             "zenoh_host": "127.0.0.1", "zenoh_config": "", "zenoh": {}, "can": {},
-            "driver": {}, "jitter": {}, "devices": {}, "capture": True},
+            "driver": {}, "jitter": {}, "devices": {}, "capture": True, "secure": ""},
 }
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("rig", "zenoh"), ("rig", "can"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream

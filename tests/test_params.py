@@ -412,6 +412,10 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     live, events = _commands(tmp_path / "live")
     assert [e["outcome"] for e in events if e["node"] == "controller"] == ["refused", "accepted"]
     assert [c["outcome"] for c in res.summary["param_changes"]] == ["refused", "accepted"]
+    from hil.report import _changes, write_report
+
+    assert _changes(tmp_path / "live") == [(good["t"], "controller: K_y=0.3, K_psi=1.2")]
+    assert len(write_report(tmp_path / "live")) == 5  # the change is marked on the time plots
 
     replay = load_scenario("figure8", {"run": {"duration": 40.0}, "rig": isolated_rig("r"),
                                        "schedule": [{"t": k * scn.controller.period, "set": {
@@ -429,3 +433,69 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     base, _ = _commands(tmp_path / "plain")
     assert all(base[j] == live[j] for j in range(k))  # nothing changed before step k
     assert any(base[j] != live[j] for j in range(k, k + 5))  # and it did from step k on
+
+
+# ----------------------------------------------------------------------------- secure profile
+
+
+@pytest.mark.slow
+def test_secure_profile_only_the_tuner_sets(tmp_path):
+    """No credentials: refused connection; read-only user: connected, telemetry flows, every
+    parameter query denied; the tuning user sets. The CLI says which of these happened."""
+    from hil.param_service import ParamClient, ParamServiceError
+    from hil.secure import client_overrides, init_profile, node_overrides
+
+    sec = tmp_path / "secrets"
+    init_profile(sec)
+    assert oct((sec / "users.txt").stat().st_mode & 0o777) == "0o600"
+    over = node_overrides(sec, "auv1")
+    assert over["scouting/gossip/enabled"] is False
+    assert over["access_control"]["subjects"][0]["usernames"] == ["rig", "viewer"]
+    rig = {**isolated_rig(tmp_path.name), "secure": str(sec)}
+    scn = load_scenario("figure8", {"rig": rig})
+    sets = sum((["--set", s] for s in as_sets(rig)), []) + ["--set", f"rig.secure={sec}"]
+    # a wall-clock run, ended by SIGTERM once the checks are done (no race with its end)
+    proc = subprocess.Popen([sys.executable, "-m", "hil", "launch", "figure8", "--clock", "wall",
+                             "--duration", "150", "--quiet", "--no-plots", "--out",
+                             str(tmp_path / "run"), *sets], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    sets += ["--timeout", "1"]
+    from dataclasses import replace
+
+    def client(cred):
+        auth = client_overrides(cred) if cred else {}
+        return ParamClient(replace(scn.rig, zenoh={**auth, **dict(scn.rig.zenoh)}), timeout=1.0)
+
+    with client(sec / "tuner.credentials") as tuner:
+        start = _wait_service(tuner, "controller")
+        assert start["values"]["K_y"] == 0.216
+        with client(None) as anon:
+            assert not anon.connected(1.0)
+            with pytest.raises(ParamServiceError, match="refused this session"):
+                anon.set("controller", {"K_y": 0.3})
+        truth = []
+        with client(sec / "viewer.credentials") as viewer:
+            sub = viewer.node.session.declare_subscriber(
+                f"hil/{scn.rig.vehicle}/plant/truth", lambda s: truth.append(1))
+            with pytest.raises(ParamServiceError, match="NOT ALLOWED"):
+                viewer.set("controller", {"K_y": 0.3})
+            with pytest.raises(ParamServiceError, match="NOT ALLOWED"):
+                viewer.get("controller")
+            r = _hil("param", "set", "controller", "K_y=0.31", "--credentials",
+                     str(sec / "viewer.credentials"), *sets)
+            assert r.returncode == 2 and "NOT ALLOWED" in r.stderr
+            time.sleep(0.5)
+            sub.undeclare()
+        assert len(truth) > 3  # telemetry keeps flowing to the read-only user
+        r = _hil("param", "set", "controller", "K_y=0.31", *sets)
+        assert r.returncode == 2 and "refused this session" in r.stderr
+        assert tuner.get("controller")["controller"]["values"]["K_y"] == 0.216  # unchanged
+        ok = tuner.set("controller", {"K_y": 0.3})
+        assert ok["outcome"] == "accepted" and ok["who"]
+        assert tuner.get("controller")["controller"]["values"]["K_y"] == 0.3
+    proc.terminate()
+    assert proc.wait(timeout=60) == 130, proc.stdout.read()
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["failed_nodes"] == [] and summary["interrupted"]
+    assert [(c["node"], c["new"]) for c in summary["param_changes"]] == [
+        ("controller", {"K_y": 0.3})]
