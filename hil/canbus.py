@@ -12,8 +12,9 @@
   the receive buffer is raised to up to 4 MiB so a stalled receiver does not lose a burst,
   and ``IPV6_MULTICAST_ALL`` is turned off so two groups on one port do not hear each other.
   The wire format stays python-can's (msgpack), so ``can.viewer`` etc. interoperate;
-- ``socketcan``: Linux kernel CAN (``can0``, ``vcan0``); :class:`BusUnavailable` where the
-  kernel has no CAN support (these build machines).
+- ``socketcan``: Linux kernel CAN (``can0``, ``vcan0``), receive buffer raised as for
+  udp_multicast; :class:`BusUnavailable` where the kernel has no CAN support (these build
+  machines: the tests run it in a QEMU guest, hil/vm.py).
 
 Pacing: a frame occupies the bus for :func:`frame_bits` bit times (the real stuffed length of
 that frame, CRC-15 included). ``send`` waits (sleep to ~200 µs before the slot, then
@@ -477,6 +478,18 @@ class _Backend:
     skipped = 0  # received datagrams/frames that were not classic data frames
 
 
+def _raise_rcvbuf(sock: socket.socket) -> None:
+    """Ask for a ``RCVBUF`` receive buffer, so a receiver that stalls does not lose a burst."""
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF)
+            break
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped
+            continue
+
+
 class _PythonCanBackend(_Backend):
     """virtual and socketcan: python-can's own bus does everything."""
 
@@ -532,14 +545,7 @@ class _UdpBackend(_Backend):
         self._tx: socket.socket | None = None
         try:
             self._rx = socket.socket(fileno=os.dup(self._bus.fileno()))
-            for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-                if opt is None:
-                    continue
-                try:
-                    self._rx.setsockopt(socket.SOL_SOCKET, opt, RCVBUF)
-                    break
-                except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped
-                    continue
+            _raise_rcvbuf(self._rx)
             if sys.platform.startswith("linux"):
                 # Linux delivers to a socket every group joined by anyone on its port unless
                 # IPV6_MULTICAST_ALL is off: without this, two groups on one port hear each other.
@@ -773,6 +779,9 @@ def open_bus(
                           receive_own_messages=cfg.receive_own_messages)
         except (can.CanError, OSError) as e:
             raise BusUnavailable(f"cannot open socketcan {cfg.channel}: {e}") from e
+        # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
+        # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
+        _raise_rcvbuf(bus.socket)
         backend = _PythonCanBackend(bus)
     return CanBus(cfg, backend, clock=clock, sleep=sleep, capture=capture,
                   load_window=load_window)

@@ -81,6 +81,7 @@ RESULT_FILES = ("cmd.sh", "stdout", "stderr", "exit_code", "console.log", "guest
                 "guest_done_s")
 DOWNLOAD_TIMEOUT = 900.0  # s per apt-get download
 TOOL_TIMEOUT = 300.0  # s per dpkg-deb / apt-cache call
+PASS_ENV = ("VIRTUAL_ENV", "CONDA_PREFIX", "PYTHONPATH")  # passed to the guest command
 KILL_WAIT = 10.0  # s to wait for a killed QEMU to be reaped
 _IFNAME = re.compile(r"^[A-Za-z0-9_.-]{1,15}$")
 _XZ_MAGIC = b"\xfd7zXZ\x00"
@@ -118,6 +119,7 @@ class VmConfig:
     cpus: int = 2
     vcan: tuple[str, ...] = ("vcan0", "vcan1")
     qemu: str = "qemu-system-x86_64"
+    cpu: str = "max"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cache_dir", Path(self.cache_dir).expanduser())
@@ -264,7 +266,8 @@ def cpio_newc(entries: Iterable[tuple[str, int, bytes]]) -> bytes:
 
 def init_script(modules: Sequence[str]) -> str:
     """The guest's ``/init`` (busybox sh, PID 1). Kernel command line: ``hil.results=PATH``
-    (the writable share's path, also its mount point in the guest root), ``hil.vcan=a,b``.
+    (the writable share's path, also its mount point in the guest root), ``hil.vcan=a,b``,
+    ``hil.rmem_max=BYTES`` (the host's ``net.core.rmem_max``, so socket buffers match it).
     It never returns: every path ends in ``poweroff -f`` (QEMU runs with ``-no-reboot``)."""
     loads = "\n".join(f"insmod /modules/{m}.ko || die 'insmod {m}'" for m in modules)
     return f"""#!/bin/busybox sh
@@ -276,10 +279,12 @@ mount -t devtmpfs devtmpfs /dev
 die() {{ echo "hil-vm: setup failed: $*"; sync; poweroff -f; sleep 10; }}
 RESULTS=
 VCAN=
+RMEM_MAX=
 for arg in $(cat /proc/cmdline); do
   case "$arg" in
     hil.results=*) RESULTS="${{arg#hil.results=}}" ;;
     hil.vcan=*) VCAN="${{arg#hil.vcan=}}" ;;
+    hil.rmem_max=*) RMEM_MAX="${{arg#hil.rmem_max=}}" ;;
   esac
 done
 [ -n "$RESULTS" ] || die "no hil.results= on the kernel command line"
@@ -298,6 +303,7 @@ mount -t proc proc /newroot/proc && mount -t sysfs sysfs /newroot/sys \\
 mkdir -p /newroot/dev/pts /newroot/dev/shm
 mount -t devpts devpts /newroot/dev/pts && mount -t tmpfs -o mode=1777 tmpfs /newroot/dev/shm \\
   && mount -t tmpfs -o mode=0755 tmpfs /newroot/run || die "devpts/shm/run"
+[ -n "$RMEM_MAX" ] && echo "$RMEM_MAX" > /proc/sys/net/core/rmem_max
 ip link set lo up || die "lo"
 for n in $(echo "$VCAN" | sed 's/,/ /g'); do
   ip link add dev "$n" type vcan && ip link set "$n" up || die "vcan $n"
@@ -334,17 +340,18 @@ def _qemu_path(p: Path) -> str:
     return s.replace(",", ",,")  # QEMU option syntax: a literal comma is doubled
 
 
-def qemu_argv(image: VmImage, cfg: VmConfig, results_dir: Path, accel_name: str = "tcg"
-              ) -> list[str]:
+def qemu_argv(image: VmImage, cfg: VmConfig, results_dir: Path, accel_name: str = "tcg",
+              rmem_max: int | None = None) -> list[str]:
     """The QEMU command line: no network device (``-nic none``, ``-nodefaults``), the host
     root read-only over 9p, ``results_dir`` writable, serial console on stdout."""
     if accel_name not in ("tcg", "kvm"):
         raise ValueError(f"accel must be tcg or kvm, got {accel_name!r}")
     res = _qemu_path(results_dir)
     append = (f"console=ttyS0 quiet panic=-1 mitigations=off rdinit=/init "
-              f"hil.results={results_dir} hil.vcan={','.join(cfg.vcan)}")
+              f"hil.results={results_dir} hil.vcan={','.join(cfg.vcan)}"
+              + (f" hil.rmem_max={int(rmem_max)}" if rmem_max else ""))
     return [cfg.qemu, "-nodefaults", "-no-user-config",
-            "-machine", f"pc,accel={accel_name}", "-cpu", "max" if accel_name == "tcg" else "host",
+            "-machine", f"pc,accel={accel_name}", "-cpu", cfg.cpu if accel_name == "tcg" else "host",
             "-m", str(cfg.memory_mb), "-smp", str(cfg.cpus),
             "-display", "none", "-serial", "stdio", "-monitor", "none", "-nic", "none",
             "-no-reboot",
@@ -583,6 +590,13 @@ def _die_with_parent() -> None:  # pragma: no cover - runs in the child before e
         pass
 
 
+def _host_rmem_max() -> int | None:
+    try:
+        return int(Path("/proc/sys/net/core/rmem_max").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def _read(p: Path) -> str:
     try:
         return p.read_text(errors="replace")
@@ -601,7 +615,8 @@ def run(image: VmImage, argv: Sequence[str], *, cfg: VmConfig | None = None,
         results_dir: str | os.PathLike[str], timeout: float = 300.0, cwd: str | None = None,
         env: Mapping[str, str] | None = None) -> VmResult:
     """Boot a fresh guest, run ``argv`` in the host root (``cwd``, default the current
-    directory) with ``env`` added to a minimal environment, power off; at most ``timeout`` s
+    directory) with ``env`` added to a minimal environment (PATH, HOME, the Python
+    environment's variables; ``HIL_VM_GUEST=1``, ``HIL_VM_RESULTS``), power off; at most ``timeout`` s
     of wall time, after which the guest is killed (``timed_out``, ``exit_code`` None).
 
     ``results_dir`` (created if needed) is the guest's one writable host folder; this run's
@@ -619,12 +634,15 @@ def run(image: VmImage, argv: Sequence[str], *, cfg: VmConfig | None = None,
     res.mkdir(parents=True, exist_ok=True)
     for name in RESULT_FILES:
         (res / name).unlink(missing_ok=True)
-    base_env = {"PATH": "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+    # a minimal environment; PATH and the Python environment's variables are the caller's,
+    # so the same commands resolve (the guest sees the same filesystem)
+    base_env = {"PATH": os.environ.get("PATH") or "/usr/local/bin:/usr/bin:/bin",
                 "HOME": str(Path.home()), "LANG": "C.UTF-8", "TERM": "dumb",
+                **{k: v for k, v in os.environ.items() if k in PASS_ENV or k.startswith("PYENV_")},
                 "HIL_VM_GUEST": "1", "HIL_VM_RESULTS": str(res)}
     (res / "cmd.sh").write_text(command_script(argv, cwd or os.getcwd(),
                                                {**base_env, **(env or {})}))
-    qargv = qemu_argv(image, cfg, res, accel())
+    qargv = qemu_argv(image, cfg, res, accel(), _host_rmem_max())
     t0 = time.monotonic()
     timed_out = False
     with open(res / "console.log", "wb") as console:

@@ -2,7 +2,8 @@
 config validation, capture files and the ``hil can`` commands.
 
 udp_multicast tests use a fresh ff01:: group and a free port each (docs/environment.md);
-socketcan tests skip here with the reason from ``socketcan_available`` (no kernel CAN).
+socketcan tests (marked ``socketcan``) run on a real vcan0: natively where the kernel has one,
+else in the hil vm QEMU guest (tests/conftest.py), else they skip with the reason.
 """
 
 from __future__ import annotations
@@ -144,7 +145,8 @@ def _udp_cfg(request, **kw) -> BusConfig:
 # ----------------------------------------------------------------------------- back-ends
 
 
-@pytest.fixture(params=["virtual", "udp_multicast", "socketcan"])
+@pytest.fixture(params=["virtual", "udp_multicast",
+                        pytest.param("socketcan", marks=pytest.mark.socketcan)])
 def bus_cfg(request) -> BusConfig:
     if request.param == "socketcan":
         ok, reason = socketcan_available("vcan0")
