@@ -34,6 +34,7 @@ from controller.reference import Desired
 from controller.tde import Command, Diagnostics, initial_memory, step
 from drivers.devices import DeviceBank
 from drivers.driver import ActuatorDriver
+from drivers.jitter import JitterConfig
 from plant.actuators import Actuators, actuators_at
 from plant.dynamics import STATE_NAMES, make_derivatives, rk4_step
 from plant.sensors import Measurement, Sensors
@@ -102,6 +103,20 @@ def initial_state(scn: Scenario, des: Desired) -> tuple[tuple[float, ...], Actua
     return _body_state(scn, des, des.theta), Actuators(min(n0, lim.thruster.n_max), 0.0, 0.0)
 
 
+def _schedule_faults(bank: Any, cfg: Any, t: float, now: dict[str, Any]) -> None:
+    """A scheduled change of device fault modes (rig.devices.faults.*): set what differs
+    from ``now`` (device -> FaultSpec in force, updated)."""
+    from drivers.devices import FaultSpec
+
+    for dev in ("esc", "fin1", "fin2", "fin3", "fin4"):
+        want = cfg.faults.get(dev) or FaultSpec()
+        if now.get(dev, bank.config.faults.get(dev) or FaultSpec()) != want:
+            kw = {f: getattr(want, f) for f in ("delay", "corrupt", "prob", "ramp", "silent")
+                  if getattr(want, f) != getattr(FaultSpec(), f)}
+            bank.set_fault(dev, want.mode, t=t, **kw)
+            now[dev] = want
+
+
 def run(scn: Scenario) -> SimResult:
     """Fly ``scn`` on its ``command_path``; see the module docstring."""
     if scn.command_path == "driver":
@@ -129,6 +144,7 @@ def run(scn: Scenario) -> SimResult:
         t = k * L
         while schedule and schedule[0][0] <= t + 1e-9:  # applied between two steps
             cp, cur = schedule[0][1].controller, schedule[0][1].current
+            sensors.cfg = schedule[0][1].sensors
             schedule.pop(0)
         ref = refs[k]
         meas = sensors.measure(t, s, cur)
@@ -207,6 +223,7 @@ def _run_driver(scn: Scenario) -> SimResult:
 
     rows = []
     schedule = list(scn.schedule)
+    faults_now: dict[str, Any] = {}
     diverged = False
     reason = ""
     applied: Command | None = None
@@ -216,8 +233,12 @@ def _run_driver(scn: Scenario) -> SimResult:
         while schedule and schedule[0][0] <= t + 1e-9:
             nxt = schedule[0][1]
             cp, cur = nxt.controller, nxt.current
-            new_cfg, _ = driver_config(nxt)
+            sensors.cfg = nxt.sensors
+            new_cfg, new_jit = driver_config(nxt)
             drv.set_limits(thruster=new_cfg.thruster, fins=new_cfg.fins)
+            if (new_jit or JitterConfig()) != drv.jitter:
+                drv.set_jitter(new_jit)
+            _schedule_faults(bank, device_config(nxt), t, faults_now)
             schedule.pop(0)
         # the devices' status frames of the step that ended at t (the rig's lockstep order)
         for fr in bank.poll_frames(t):

@@ -499,3 +499,21 @@ def test_secure_profile_only_the_tuner_sets(tmp_path):
     assert summary["failed_nodes"] == [] and summary["interrupted"]
     assert [(c["node"], c["new"]) for c in summary["param_changes"]] == [
         ("controller", {"K_y": 0.3})]
+
+
+# ----------------------------------------------------------------------------- hil sim
+
+
+def test_sim_applies_scheduled_sensor_and_device_changes_from_their_step():
+    from hil.sim import run
+
+    base = {"run": {"duration": 20.0, "command_path": "driver"}}
+    plain = run(load_scenario("figure8", base)).columns
+    sched = run(load_scenario("figure8", {**base, "schedule": [{"t": 10.0, "set": {
+        "sensors.pos_std": 0.5, "rig.devices.faults.fin2.mode": "stuck"}}]})).columns
+    k = 100  # t = 10 s
+    assert (plain["meas_x"][:k] == sched["meas_x"][:k]).all()
+    assert abs(sched["meas_x"][k:] - sched["x"][k:]).mean() > \
+        3 * abs(plain["meas_x"][k:] - plain["x"][k:]).mean()
+    assert (plain["act_delta_r"][:k + 1] == sched["act_delta_r"][:k + 1]).all()
+    assert not (plain["act_delta_r"][k + 5:] == sched["act_delta_r"][k + 5:]).all()
