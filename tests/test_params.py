@@ -407,6 +407,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     assert res.ok, res.summary["nodes"]
     assert bad["outcome"] == "refused" and "poles" in bad["refused"]["K_r"]
     assert good["outcome"] == "accepted" and good["version"] == 1
+    assert good["old"] == {"K_y": 0.216, "K_psi": 1.08}  # the refused set changed nothing
     k = good["k"]
     assert 60 <= k < 400
     live, events = _commands(tmp_path / "live")
