@@ -18,6 +18,7 @@ import lzma
 import math
 import multiprocessing
 import os
+import re
 import stat
 import struct
 import subprocess
@@ -291,6 +292,99 @@ def test_exit_code_and_output_come_from_the_results_folder(tmp_path, monkeypatch
                results_dir=res)
     with pytest.raises(ValueError, match="timeout"):
         vm.run(_image(tmp_path), ["true"], results_dir=res, timeout=math.inf)
+
+
+# ----------------------------------------------------------------------------- the plugin
+
+_PLUGIN_CONFTEST = """
+import os
+pytest_plugins = ("hil.vm_pytest",)
+if os.environ.get("HIL_VM_GUEST"):  # the fake guest below is this host: pretend vcan0 is up
+    import hil.vm_pytest
+    hil.vm_pytest.socketcan_available = lambda channel="vcan0": (True, "pretend")
+"""
+_PLUGIN_TESTS = """
+import pytest
+
+@pytest.mark.socketcan
+def test_pass():
+    pass
+
+@pytest.mark.socketcan
+def test_fail():
+    assert 6 * 7 == 43
+
+@pytest.mark.socketcan
+def test_skip():
+    pytest.skip("no vcan9")
+
+def test_host_only():
+    pass
+"""
+
+
+def _pytest_run(tmp_path: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
+    (tmp_path / "conftest.py").write_text(_PLUGIN_CONFTEST)
+    (tmp_path / "test_x.py").write_text(_PLUGIN_TESTS)
+    full = {k: v for k, v in os.environ.items()
+            if k not in ("HIL_VM", "HIL_VM_GUEST", vm_pytest.REPORT_ENV)}
+    full.update(HIL_VM_CACHE=str(tmp_path / "cache"), **env)
+    return subprocess.run([sys.executable, "-m", "pytest", "-q", "-rA", "-p", "no:cacheprovider",
+                           "--rootdir", str(tmp_path), str(tmp_path / "test_x.py"), *args],
+                          cwd=tmp_path, env=full, capture_output=True, text=True, timeout=120)
+
+
+def _fake_prepared_guest(tmp_path: Path) -> str:
+    """A cache with a (dummy) prepared kernel and a fake QEMU that runs the guest's command
+    on this host, writing the exit code as the real guest's init does. Returns a PATH."""
+    kdir = tmp_path / "cache" / "6.1.0-0-amd64"
+    (kdir / "modules").mkdir(parents=True)
+    (kdir / "modules" / "vcan.ko").write_bytes(b"ko")
+    (kdir / "vmlinux").write_bytes(b"elf")
+    (kdir / "manifest.json").write_text(json.dumps({
+        "kernel_release": "6.1.0-0-amd64", "kernel_version": "6.1.0-0", "modules": ["vcan"],
+        "prepare_s": 0.0}))
+    (tmp_path / "cache" / "busybox" / "1.35").mkdir(parents=True)
+    (tmp_path / "cache" / "busybox" / "1.35" / "busybox").write_bytes(b"bb")
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    q = bindir / "qemu-system-x86_64"
+    q.write_text("#!/bin/sh\n"
+                 "RES=$(echo \"$*\" | sed -n 's/.*hil.results=\\([^ ]*\\).*/\\1/p')\n"
+                 "sh \"$RES/cmd.sh\" > \"$RES/stdout\" 2> \"$RES/stderr\"\n"
+                 "echo $? > \"$RES/exit_code\"\n")
+    q.chmod(0o755)
+    return f"{bindir}:{os.environ['PATH']}"
+
+
+def test_plugin_reports_each_guest_test_under_its_own_id(tmp_path):
+    r = _pytest_run(tmp_path, PATH=_fake_prepared_guest(tmp_path))
+    out = r.stdout
+    assert r.returncode == 1, out + r.stderr
+    assert re.search(r"PASSED .*test_x.py::test_pass", out)
+    assert re.search(r"FAILED .*test_x.py::test_fail", out)
+    assert re.search(r"SKIPPED .*in the QEMU guest: no vcan9", out)
+    assert re.search(r"PASSED .*test_x.py::test_host_only", out)
+    # the guest's own traceback, shown under the host's test id
+    assert "[in the QEMU guest, call]" in out and "assert (6 * 7) == 43" in out
+    assert "2 of 3 socketcan tests ran in the QEMU guest on a real vcan0 (Linux " \
+           "6.1.0-0-amd64" in out and "1 failed, 1 passed, 1 skipped" in out
+
+
+def test_plugin_without_a_guest_skips_or_fails_with_the_reason(tmp_path):
+    r = _pytest_run(tmp_path)  # auto, nothing prepared
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert len(re.findall(r"SKIPPED .*no QEMU guest .*hil vm prepare", r.stdout)) == 3
+    assert "3 socketcan tests skipped: socketcan vcan0 unavailable here" in r.stdout
+    r = _pytest_run(tmp_path, "--vm=off")
+    assert r.returncode == 0 and "the QEMU guest is off (--vm=off" in r.stdout
+    r = _pytest_run(tmp_path, HIL_VM="require")
+    assert r.returncode == 1 and len(re.findall(r"FAILED .*test_x.py::test_", r.stdout)) == 3
+    assert "--vm=require: socketcan vcan0 unavailable here" in r.stdout
+    r = _pytest_run(tmp_path, "-m", "not socketcan")
+    assert r.returncode == 0 and "socketcan tests" not in r.stdout  # none selected
+    r = _pytest_run(tmp_path, HIL_VM="sometimes")
+    assert r.returncode != 0 and "HIL_VM must be one of" in r.stderr
 
 
 # ----------------------------------------------------------------------------- one real guest
