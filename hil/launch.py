@@ -276,7 +276,7 @@ def _record_can(rig: Any, rec: McapRecorder, stop: threading.Event) -> None:
         while not stop.is_set():
             f = bus.recv(0.1)
             if f is not None:
-                rec.write_can(f.arbitration_id, f.data, time.time_ns())
+                rec.write_can(f.arbitration_id, f.data, time.time_ns(), f.is_extended_id)
 
 
 def _stop_all(procs: dict[str, subprocess.Popen]) -> None:

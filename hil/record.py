@@ -19,7 +19,8 @@ CHUNK = 32 * 1024  # bytes: a crash loses at most the chunk being written
 
 
 _CAN_SCHEMA = {"title": "hil.can_frame", "type": "object", "properties": {
-    "id": {"type": "integer"}, "dlc": {"type": "integer"}, "data": {"type": "string"},
+    "id": {"type": "integer"}, "extended": {"type": "boolean"},
+    "dlc": {"type": "integer"}, "data": {"type": "string"},
     "name": {"type": ["string", "null"]}, "signals": {"type": "object"}},
     "required": ["id", "dlc", "data"]}
 
@@ -63,20 +64,25 @@ class McapRecorder:
             self._w.add_message(ch, t_ns, data, t_ns)
             self.messages += 1
 
-    def write_can(self, arbitration_id: int, data: bytes, t_ns: int) -> None:
+    def write_can(self, arbitration_id: int, data: bytes, t_ns: int,
+                  is_extended_id: bool = False) -> None:
+        """One CAN frame, decoded by the rig's DBC when it is one of its (standard-id)
+        frames; other protocols' frames (DroneCAN, VESC: extended ids) are recorded raw."""
         if self._db is None:
             from drivers.codec import load_database
 
             self._db = load_database()
         name, signals = None, {}
         try:
+            if is_extended_id:
+                raise KeyError(arbitration_id)
             m = self._db.get_message_by_frame_id(arbitration_id)
             name = m.name
             signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
                        for k, v in m.decode(data, decode_choices=False).items()}
         except Exception:  # unknown id or undecodable payload: record it raw
             pass
-        rec = {"id": arbitration_id, "dlc": len(data), "data": data.hex(), "name": name,
+        rec = {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data), "data": data.hex(), "name": name,
                "signals": signals}
         with self._lock:
             if self._closed:

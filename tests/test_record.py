@@ -18,3 +18,14 @@ def test_mcap_readable_after_a_crash(tmp_path):
     ks = [m["k"] for topic, _, m in cut if topic.endswith("clock")]
     assert len(ks) > 2000 and ks == list(range(len(ks)))  # everything up to the last chunk
     assert cut[0][2] == {"k": 0, "t": 0.0, "dt": 0.1, "stop": False}
+
+
+def test_extended_id_frames_are_not_read_as_dbc_frames(tmp_path):
+    """A VESC SET_RPM to controller 0 has the extended id 0x300, the DBC heartbeat's number."""
+    r = McapRecorder(tmp_path / "run.mcap")
+    r.write_can(0x300, bytes(8), 1)
+    r.write_can(0x300, bytes.fromhex("00000bb8"), 2, is_extended_id=True)
+    r.close()
+    (_, _, std), (_, _, ext) = list(read_mcap(tmp_path / "run.mcap"))
+    assert std["name"] == "Driver_Heartbeat" and not std["extended"]
+    assert ext["name"] is None and ext["extended"] and ext["data"] == "00000bb8"
