@@ -92,19 +92,9 @@ def _with_params_file(args: argparse.Namespace, over: dict) -> dict:
     path = getattr(args, "params", None)
     if not path:
         return over
-    import tomllib
-    from pathlib import Path
+    from .scenario import _merge_free, read_toml
 
-    from .scenario import _merge_free
-
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"--params: no such file: {p}")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise UserError(f"--params {p}: {e}") from None
-    return _merge_free(data, over)
+    return _merge_free(read_toml(path, "--params"), over)
 
 
 def _rig_overrides(args: argparse.Namespace) -> dict:

@@ -11,7 +11,6 @@ import argparse
 import json
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -171,12 +170,9 @@ def _set_all(args: argparse.Namespace, targets: dict[str, dict[str, Any]],
 
 
 def _load_targets(path: Path, node: str | None) -> dict[str, dict[str, Any]]:
-    if not path.is_file():
-        raise ParamCliError(f"no such file: {path}")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ParamCliError(f"{path}: {e}") from None
+    from .scenario import read_toml
+
+    data = read_toml(path, "hil param load")
     per_node, unknown = scenario_changes(flatten(data))
     if unknown:
         raise ParamCliError(f"{path}: no live parameter for {', '.join(unknown)}")

@@ -158,6 +158,17 @@ def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = (
     return out
 
 
+def read_toml(path: str | Path, what: str = "") -> dict[str, Any]:
+    """A TOML file as a dict; a missing or malformed file is a ScenarioError naming it."""
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"{what + ': ' if what else ''}no such file: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{what + ' ' if what else ''}{p}: {e}") from None
+
+
 def _merge_free(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     """Deep merge of two override trees (no key checks: load_scenario checks the result)."""
     out = copy.deepcopy(base)
