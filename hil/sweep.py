@@ -508,6 +508,7 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
     """Run every task of ``spec`` into ``run_dir`` (created); see the module docstring."""
     from .rundir import write_scenario
 
+    t_start = time.perf_counter()
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     tasks = spec.prepare()
@@ -564,7 +565,8 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
         log.close()
-    wall = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    wall = t1 - t0
     if bar:
         bar.update(len(rows), sum(r["status"] != "ok" for r in rows), final=True)
     rows.sort(key=lambda r: r["index"])
@@ -577,6 +579,9 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
              *(f"{m}_{k}" for m in STAT_METRICS for k in STATISTICS)]
     _write_csv(run_dir / "points.csv", done_points, pcols)
     _write_parquet(run_dir / "points.parquet", done_points, pcols)
+    t2 = time.perf_counter()
+    written = write_plots(run_dir, rows, spec.grid) if (plots and rows) else []
+    t3 = time.perf_counter()
     sim_s = sum(r["duration_s"] or 0.0 for r in rows)
     info = {
         "scenario": spec.scenario, "set": list(spec.overrides),
@@ -586,7 +591,9 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
         "diverged": sum(r["status"] == "diverged" for r in rows),
         "error": sum(r["status"] == "error" for r in rows),
         "interrupted": interrupted,
-        "timing": {"wall_time_s": wall, "simulated_s": sim_s,
+        # wall_time_s: the runs (pool start to the last row); the phases around them apart
+        "timing": {"wall_time_s": wall, "prepare_s": t0 - t_start, "write_s": t2 - t1,
+                   "plots_s": t3 - t2, "simulated_s": sim_s,
                    "aggregate_real_time_factor": sim_s / wall if wall > 0 else None,
                    "wall_s_in_runs": sum(r["wall_s"] or 0.0 for r in rows),
                    "cpu_s_in_runs": sum(r["cpu_s"] or 0.0 for r in rows)},
@@ -595,7 +602,6 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
     from .messages import json_safe
 
     (run_dir / "sweep.json").write_text(json.dumps(json_safe(info), indent=2) + "\n")
-    written = write_plots(run_dir, rows, spec.grid) if (plots and rows) else []
     return SweepResult(run_dir, rows, points, interrupted, wall, info, written)
 
 
