@@ -210,8 +210,10 @@ def test_ctrl_c_stops_every_node_and_keeps_the_run(tmp_path):
     from hil.testing import as_sets
 
     rig = isolated_rig(tmp_path.name)
+    # wall clock at 4x: the lap takes ~47 s, so the interrupt comes mid-run however loaded
+    # the machine is (a lockstep lap can end before a slow poll of the recording sees 5 s)
     cmd = [sys.executable, "-m", "hil", "launch", "figure8", "--quiet", "--no-plots",
-           "--out", str(tmp_path / "run")]
+           "--clock", "wall", "--time-scale", "4", "--out", str(tmp_path / "run")]
     for s in as_sets(rig):
         cmd += ["--set", s]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
