@@ -134,7 +134,7 @@ every run (`load_scenario` + `hil.sim.run`), and writing `runs.csv`/`.parquet`,
 
 | quantity | value | target |
 |---|---|---|
-| {args.runs}-run sweep of `figure8` ({args.runs} seeds, {sim_s / info['runs_done']:.1f} s laps, direct path), {jobs} workers, best of {args.repeats} | **{best:.2f} s** wall ({sim_s / best:,.0f}x real time in aggregate) | <= 15 s |
+| {args.runs}-run sweep of `figure8` ({args.runs} seeds, {sim_s / info['runs_done']:.1f} s laps, direct path), {jobs} workers, best of {args.repeats} | **{best:.2f} s** wall ({sim_s / best:,.0f}x real time in aggregate) | <= 15 s ({'met' if best <= 15.0 else 'not met at this load'}) |
 | the same, median of {args.repeats} | {med:.2f} s (all: {', '.join(f'{w:.2f}' for w in walls)}) | |
 | phases of the best sweep: prepare (validate, imports) / runs (pool start to last row) / files / plots | {bi['prepare_s']:.2f} / {bi['wall_time_s']:.2f} / {bi['write_s']:.2f} / {bi['plots_s']:.2f} s | |
 | per run inside the workers (last sweep): CPU time / wall time | {per_run_cpu * 1e3:.0f} ms / {per_run_wall * 1e3:.0f} ms | |
