@@ -20,6 +20,7 @@ each test's reports are appended to.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import shutil
@@ -192,16 +193,18 @@ class _Plan:
         results = Path(tempfile.mkdtemp(prefix="hil-vm-pytest-"))
         report = results / "report.jsonl"
         root = self.config.rootpath
-        # hypothesis' pytest plugin costs ~3 s of imports in the guest; no socketcan test
-        # needs it (its @given still works without the plugin)
-        argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
-                "-p", "no:hypothesispytest", "--durations=5", "--rootdir", str(root),
-                *self.nodeids]
+        # Plugins are not auto-loaded in the guest (the entry-point scan and hypothesis'
+        # plugin cost ~2-5 s of emulated CPU; @given works without the plugin); pytest-timeout
+        # is loaded explicitly for the suite's `timeout` setting.
+        plugins = ["-p", "pytest_timeout"] if importlib.util.find_spec("pytest_timeout") else []
+        argv = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", *plugins,
+                "--durations=5", "--rootdir", str(root), *self.nodeids]
         keep = False
         try:
             try:
                 self.run = vm.run(self.image, argv, results_dir=results, timeout=_timeout(),
-                                  cwd=str(root), env={REPORT_ENV: str(report), "HIL_VM": "off"})
+                                  cwd=str(root), env={REPORT_ENV: str(report), "HIL_VM": "off",
+                                                      "PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"})
             except vm.VmError as e:
                 self.run_error = str(e)
                 keep = True
