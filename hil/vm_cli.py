@@ -22,9 +22,9 @@ def _config(args: argparse.Namespace) -> vm.VmConfig:
         kw["cache_dir"] = Path(args.cache)
     if getattr(args, "kernel_package", None):
         kw["kernel_package"] = args.kernel_package
-    if getattr(args, "memory", None):
+    if getattr(args, "memory", None) is not None:
         kw["memory_mb"] = args.memory
-    if getattr(args, "cpus", None):
+    if getattr(args, "cpus", None) is not None:
         kw["cpus"] = args.cpus
     return vm.VmConfig(**kw)
 

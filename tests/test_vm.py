@@ -248,6 +248,34 @@ def test_parse_report_outcomes():
     assert out["t::d"].outcome == "failed" and "teardown" in out["t::d"].text
 
 
+@pytest.mark.parametrize("argv, msg", [
+    (["run"], "no command given"),
+    (["run", "--"], "no command given"),
+    (["run", "--timeout", "0", "--", "true"], "--timeout must be positive"),
+    (["run", "--cpus", "0", "--", "true"], "cpus must be an integer"),
+    (["run", "--memory", "64", "--", "true"], "memory_mb must be an integer"),
+    (["run", "--env", "NOEQUALS", "--", "true"], "--env takes KEY=VALUE"),
+    (["run", "--cache", "{tmp}", "--", "true"], "run `hil vm prepare`"),
+    (["prepare", "--kernel-package", "bash"], "linux-image-*"),
+])
+def test_cli_user_errors_are_one_line(argv, msg, tmp_path, capsys):
+    from hil.cli import main
+
+    assert main(["vm", *[a.replace("{tmp}", str(tmp_path)) for a in argv]]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1 and msg in err
+
+
+def test_cli_status_of_an_empty_cache(tmp_path, capsys):
+    from hil.cli import main
+
+    assert main(["vm", "status", "--cache", str(tmp_path)]) == 1
+    out = capsys.readouterr().out
+    assert f"cache {tmp_path}" in out and "not ready: no guest kernel prepared" in out
+    assert main(["vm", "status", "--cache", str(tmp_path), "--json"]) == 1
+    assert json.loads(capsys.readouterr().out)["ready"] is False
+
+
 # ----------------------------------------------------------------------------- runner, fake QEMU
 
 
