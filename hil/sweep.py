@@ -278,8 +278,9 @@ def _scenario_for(scenario: str, task: RunTask) -> Any:
     """``load_scenario(scenario, task.overrides)``. Runs of one grid point differ only in the
     seed keys the sweep sets (:data:`_SEED_KEYS`), so the point's scenario is loaded once per
     worker (the path's arc-length tables take most of a load) and given each run's seed:
-    ``Scenario.seed``, ``raw`` and, when the sweep set it, ``rig.jitter.seed`` — the only
-    places ``load_scenario`` puts them (tests/test_sweep.py checks rows against fresh loads)."""
+    ``Scenario.seed``, ``raw`` and, when the sweep set it, ``rig.jitter.seed``, in the
+    scenario and in each scheduled one — the only places ``load_scenario`` puts them
+    (tests/test_sweep.py checks rows against fresh loads)."""
     from dataclasses import replace
 
     seeds = {_set_key(i): i.split("=", 1)[1].strip() for i in task.overrides
@@ -292,13 +293,17 @@ def _scenario_for(scenario: str, task: RunTask) -> Any:
         _cache.clear()
         _cache[key] = base
     seed = int(seeds["run.seed"])
-    raw = {**base.raw, "run": {**base.raw["run"], "seed": seed}}
-    rig = base.rig
-    if "rig.jitter.seed" in seeds:
-        js = int(seeds["rig.jitter.seed"])
-        raw["rig"] = {**raw["rig"], "jitter": {**raw["rig"]["jitter"], "seed": js}}
-        rig = replace(rig, jitter={**rig.jitter, "seed": js})
-    return replace(base, seed=seed, raw=raw, rig=rig)
+    js = int(seeds["rig.jitter.seed"]) if "rig.jitter.seed" in seeds else None
+
+    def reseed(sc: Any) -> Any:
+        raw = {**sc.raw, "run": {**sc.raw["run"], "seed": seed}}
+        rig = sc.rig
+        if js is not None:
+            raw["rig"] = {**raw["rig"], "jitter": {**raw["rig"]["jitter"], "seed": js}}
+            rig = replace(rig, jitter={**rig.jitter, "seed": js})
+        return replace(sc, seed=seed, raw=raw, rig=rig)
+
+    return replace(reseed(base), schedule=tuple((t, reseed(sc)) for t, sc in base.schedule))
 
 
 def _metrics(s: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, Any]:

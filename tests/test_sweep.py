@@ -258,3 +258,20 @@ def test_prepare_lists_runs_and_seeds_the_jitter_on_the_driver_path_only():
     pinned = SweepSpec("figure8", overrides=("run.command_path=driver", "rig.jitter.seed=3"),
                        seeds=(1, 2)).prepare()
     assert all(t.overrides[-1].startswith("run.seed=") for t in pinned)
+
+
+def test_reseeded_runs_equal_fresh_loads_with_a_jitter_schedule(tmp_path):
+    """A scenario file whose schedule changes the jitter mid-run: the worker's reseeded
+    scenario (schedule included) gives the rows of fresh single runs."""
+    src = (ROOT / "hil" / "scenarios" / "figure8.toml").read_text()
+    f = tmp_path / "sched.toml"
+    f.write_text(src + '\n[[schedule]]\nt = 3.0\nset = { "rig.jitter.high" = 0.2 }\n')
+    spec = SweepSpec(str(f), overrides=("run.duration=6", "run.command_path=driver",
+                                        "rig.jitter.distribution=uniform",
+                                        "rig.jitter.high=0.02"), seeds=(1, 2, 3), jobs=1)
+    rows = execute(spec, tmp_path / "out", progress=False, plots=False).rows
+    for r in rows:
+        s = run(load_scenario(f, parse_overrides(json.loads(r["overrides"])))).summary
+        assert r["rms_total_m"] == s["table1_rms_m"]["total"]
+        assert r["drv_frames_dropped_jitter"] == s["driver"]["counters"]["frames.dropped_jitter"]
+    assert len({r["rms_total_m"] for r in rows}) == 3
