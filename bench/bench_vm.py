@@ -97,7 +97,8 @@ def main() -> int:
     body = ("| what | time | load average (1 min) at start |\n|---|---|---|\n"
             + "\n".join(f"| {a} | {b} | {c} |" for a, b, c in rows)
             + f"\n\nGuest: Linux {img.kernel_release} ({img.kernel_version}) under QEMU "
-              f"{vm.accel().upper()}, {vm.VmConfig().cpus} vCPUs, {vm.VmConfig().memory_mb} MiB.")
+              f"{vm.accel().upper()}, {vm.VmConfig().cpus} vCPUs, {vm.VmConfig().memory_mb} MiB."
+              f"\n\nReproduce: `python bench/bench_vm.py{' --fresh' if args.fresh else ''}`.")
     print(body)
     if not args.no_write:
         write_section("vm", "QEMU guest for the socketcan tests (`hil vm`)", body)
