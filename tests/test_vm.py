@@ -465,6 +465,9 @@ def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
         channels = iter(["vcan0", "vcan0"])
         test = TestBackend().test_round_trip_every_dbc_frame
     else:
+        ok, why = canbus.socketcan_available("vcan1")
+        if not ok:  # the guest has vcan1; a user's host may not
+            pytest.skip(f"needs a second vcan: {why}")
         channels = iter(["vcan1", "vcan0"])  # the sender on another interface
         test = TestBackend().test_own_frames_are_not_received
 
