@@ -220,7 +220,6 @@ class _Plan:
                 self.run_error += (f"\n--- guest stdout (tail) ---\n{_tail(r.stdout)}"
                                    f"\n--- guest stderr (tail) ---\n{_tail(r.stderr)}"
                                    f"\n--- guest console (tail) ---\n{_tail(r.console)}")
-            keep = keep or any(o.outcome == "failed" for o in self.outcomes.values())
         finally:
             if keep:
                 self.run_error += f"\n(guest files kept in {results})"
