@@ -43,7 +43,8 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
     lock = threading.Condition()
     box: dict[str, Any] = {
         "mem": initial_memory(cp, n0=act0.n, delta_s0=act0.delta_s, delta_r0=act0.delta_r),
-        "applied": None, "applied_k": -1, "nav": None, "last_k": -1, "steps": 0, "cp": cp,
+        "applied": None, "applied_k": -1, "nav": None, "t_nav": 0.0, "last_k": -1, "steps": 0,
+        "cp": cp,
     }
     L = cp.period
     clock = RigClock(rig.time_scale)
@@ -57,31 +58,44 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                              lock, lambda: (box["last_k"] + 1, (box["last_k"] + 1) * L))
         schedule = ScheduledSets(scn, "controller")
 
-        def control(nav: dict[str, Any]) -> None:
-            meas = Measurement(*(nav[k] for k in _MEAS))
+        def ready() -> bool:
+            """Lockstep: the driver's answer to our last command (deterministic anti-windup)
+            has arrived, or waited for long enough."""
+            if not lockstep or box["last_k"] < 0 or box["applied_k"] >= box["last_k"]:
+                return True
+            if time.monotonic() - box["t_nav"] >= APPLIED_WAIT:
+                node.count("lockstep.applied_timeouts")
+                return True
+            return False
+
+        def control() -> None:
+            """Step on the pending nav sample if it may go (called under the lock by whichever
+            callback completes the inputs, or by the main loop after APPLIED_WAIT)."""
+            nav = box["nav"]
+            if nav is None or not ready():
+                return
+            box["nav"] = None
             k = nav["k"]
             for changes in schedule.due(nav["t"]):
                 params.apply(changes, "schedule", "schedule")
-            with lock:
-                if lockstep and box["last_k"] >= 0:
-                    # deterministic anti-windup: the driver's answer to our last command
-                    # travels on another subscription; wait for it
-                    if not lock.wait_for(lambda: box["applied_k"] >= box["last_k"]
-                                         or node.stop.is_set(), timeout=APPLIED_WAIT):
-                        node.count("lockstep.applied_timeouts")
-                applied = box["applied"] if box["applied_k"] == box["last_k"] >= 0 else None
-                cmd, diag, mem = step(meas, ref.desired(nav["t"]), box["cp"], box["mem"], applied)
-                box["mem"] = mem
-                box["last_k"] = k
-                box["steps"] += 1
+            meas = Measurement(*(nav[f] for f in _MEAS))
+            applied = box["applied"] if box["applied_k"] == box["last_k"] >= 0 else None
+            cmd, diag, mem = step(meas, ref.desired(nav["t"]), box["cp"], box["mem"], applied)
+            box["mem"] = mem
+            box["last_k"] = k
+            box["steps"] += 1
             node.publish("command", k=k, t=nav["t"], n=cmd.n, delta_s=cmd.delta_s,
                          delta_r=cmd.delta_r, status=diag.status, t_nav_pub=nav["t_pub"],
                          **_diag_fields(diag))
-
-        def on_nav(nav: dict[str, Any]) -> None:
-            control(nav)
             if not lockstep:
                 reaction.append(time.monotonic() - nav["t_pub"])
+
+        def on_nav(nav: dict[str, Any]) -> None:
+            with lock:
+                if box["nav"] is not None:
+                    node.count("nav_overrun")  # the previous sample never got its step
+                box["nav"], box["t_nav"] = nav, time.monotonic()
+                control()
 
         def on_applied(msg: dict[str, Any]) -> None:
             vals = (msg["n"], msg["delta_s"], msg["delta_r"])
@@ -89,7 +103,7 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
             with lock:
                 box["applied"] = Command(*vals) if ok else None
                 box["applied_k"] = msg["k"]
-                lock.notify_all()
+                control()
 
         node.subscribe("plant", "nav", on_nav)
         node.subscribe("driver", "applied", on_applied)
@@ -104,6 +118,8 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                 node.stats.update(_percentiles("reaction_nav_to_command_s", reaction))
                 node.publish_diag(clock.now())
                 next_diag = time.monotonic() + 1.0
+            with lock:
+                control()  # a lockstep step whose applied message is overdue
             node.stop.wait(0.05)
         params.close()
     return 0

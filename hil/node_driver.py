@@ -104,12 +104,15 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                 if capture:
                     capture.write_sent(fr.arbitration_id, fr.data, fr.is_extended_id)
 
-        def apply(now: float, msg: dict[str, Any]) -> list:
+        def apply(now: float, msg: dict[str, Any]) -> tuple[list, dict[str, Any]]:
+            """The command through the driver core: its frames, and the ``applied`` message
+            (published after the frames are on the bus: the bus is the critical path)."""
             res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"])
-            node.publish("applied", k=msg["k"], t=now, n=res.n, delta_s=res.delta_s,
-                         delta_r=res.delta_r, lim_n=int(res.flags_n), lim_s=int(res.flags_s),
-                         lim_r=int(res.flags_r), accepted=res.accepted, state=drv.state_name)
-            return drv.poll(now)
+            applied = {"k": msg["k"], "t": now, "n": res.n, "delta_s": res.delta_s,
+                       "delta_r": res.delta_r, "lim_n": int(res.flags_n),
+                       "lim_s": int(res.flags_s), "lim_r": int(res.flags_r),
+                       "accepted": res.accepted, "state": drv.state_name}
+            return drv.poll(now), applied
 
         def on_command(msg: dict[str, Any]) -> None:
             if lockstep:
@@ -117,12 +120,13 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                     st["cmd"][msg["k"]] = msg
                     cv.notify_all()
                 return
-            with lock:
+            with lock:  # frames leave in the core's order: taken and sent under one lock
                 scheduled(msg["t"])
-                frames = apply(clock.now(), msg)
+                frames, applied = apply(clock.now(), msg)
                 st["next_k"] = msg["k"] + 1
                 node.state = drv.state_name
-            send(frames, msg["t_nav_pub"])
+                send(frames, msg["t_nav_pub"])
+            node.publish("applied", applied)
 
         def on_clock(msg: dict[str, Any]) -> None:
             with cv:
@@ -174,7 +178,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                         frames = drv.poll(now)
                         deadline = drv.next_deadline()
                         node.state = drv.state_name
-                    send(frames)
+                        send(frames)  # under the lock, as on_command's: no reordering
                     clock.sleep_until(min(deadline, now + 0.01), node.stop)
                 if time.monotonic() >= next_diag:
                     with lock:
@@ -228,12 +232,14 @@ def _lockstep_step(node: Node, cv: threading.Condition, st: dict, drv: ActuatorD
         for old in [j for j in st["cmd"] if j < k]:
             st["cmd"].pop(old)
         scheduled(t)  # the step's scheduled changes, then its command
-        frames = drv.poll(t) if msg is None else apply(t, msg)
+        frames, applied = (drv.poll(t), None) if msg is None else apply(t, msg)
         st["next_k"] = k + 1
         st["seen"] = set()
         st["wait_status"] = True
         st["step_t"] = t
     send(frames)
+    if applied is not None:
+        node.publish("applied", applied)
     if stop:
         return k
     with cv:

@@ -26,7 +26,6 @@ import sys
 import threading
 import time
 import uuid
-from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -515,25 +514,6 @@ def _settled_neutral(frames: list, ids: dict[str, int], tol: float = 0.02) -> bo
             and vals[4].signals["RPM_Setpoint"] < 1525.0 - 200.0)
 
 
-def _no_loss_but_reorder(counters: list[int]) -> bool:
-    """4-bit rolling counters, unwrapped: every value once, in order up to local swaps."""
-    if not counters:
-        return False
-    u = [counters[0]]
-    for c in counters[1:]:
-        step = (c - u[-1]) % 16
-        u.append(u[-1] + step if step <= 8 else u[-1] + step - 16)
-    return sorted(u) == list(range(min(u), min(u) + len(u)))
-
-
-def test_no_loss_but_reorder():
-    assert _no_loss_but_reorder([14, 15, 0, 1, 2])
-    assert _no_loss_but_reorder([14, 0, 15, 1, 2])  # one swap
-    assert not _no_loss_but_reorder([14, 15, 1, 2])  # 0 lost
-    assert not _no_loss_but_reorder([14, 15, 15, 0])  # repeated
-    assert not _no_loss_but_reorder([])
-
-
 @pytest.mark.socketcan
 def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     """End to end on a real vcan0: the driver and the emulated devices as two processes, the
@@ -618,16 +598,10 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     got = [(t, dec.decode(fr.arbitration_id, fr.data, t)) for t, fr in frames]
     assert frames and all(d is not None for _, d in got), dec.counters
     assert dec.counters["accepted"] == len(frames)
-    for name, fid in ids.items():
+    for name, fid in ids.items():  # strictly consecutive on every id, heartbeat included
         seq = [d.signals["Counter"] for (_, fr), (_, d) in zip(frames, got)
                if fr.arbitration_id == fid]
-        if name == "Driver_Heartbeat":
-            # hil node driver sends from two threads (command callback, deadline loop) outside
-            # its lock, so on a slow CPU (this guest) two heartbeats can swap places on the
-            # wire; none may be lost or repeated
-            assert _no_loss_but_reorder(seq), seq
-        else:
-            assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:])), (name, seq)
+        assert all((b - a) % 16 == 1 for a, b in zip(seq, seq[1:])), (name, seq)
     names = {d.name for _, d in got}
     assert {"ESC_Command", "FIN1_Command", "Driver_Heartbeat", "ESC_Status",
             "FIN4_Status"} <= names
@@ -660,7 +634,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     sent = [(x.arbitration_id, x.data) for x in cap if not x.is_rx]
     heard = [(fr.arbitration_id, fr.data) for _, fr in frames
              if fr.arbitration_id in driver_ids]
-    # exactly the frames that went on the wire (the driver writes its capture after each
-    # send, from either of its two sending threads: the order may differ, not the content)
-    assert sent and Counter(sent) == Counter(heard)
+    # exactly the frames that went on the wire, in the wire's order (the driver sends and
+    # writes its capture under one lock, from either of its two sending threads)
+    assert sent and sent == heard
     assert {x.arbitration_id for x in cap if x.is_rx} >= {ids["ESC_Status"], ids["FIN1_Status"]}
