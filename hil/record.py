@@ -25,6 +25,14 @@ _CAN_SCHEMA = {"title": "hil.can_frame", "type": "object", "properties": {
     "required": ["id", "dlc", "data"]}
 
 
+def _json(msg: dict[str, Any]) -> bytes:
+    """JSON of a decoded message; NaN/inf (not JSON) become null — walked only when present."""
+    try:
+        return json.dumps(msg, allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(json_safe(msg)).encode()
+
+
 class McapRecorder:
     """Thread-safe: Zenoh callbacks and the CAN reader write concurrently."""
 
@@ -56,11 +64,13 @@ class McapRecorder:
 
     def write(self, topic: str, message_type: str, msg: dict[str, Any], t_ns: int) -> None:
         mt = MESSAGES[message_type]
-        data = json.dumps(json_safe(msg)).encode()
+        data = _json(msg)
         with self._lock:
             if self._closed:
                 return
-            ch = self._channel(topic, f"hil.{mt.name}.v{mt.version}", mt.json_schema())
+            ch = self._channels.get(topic)
+            if ch is None:  # the schema is built once per channel, not per message
+                ch = self._channel(topic, f"hil.{mt.name}.v{mt.version}", mt.json_schema())
             self._w.add_message(ch, t_ns, data, t_ns)
             self.messages += 1
 
@@ -88,7 +98,7 @@ class McapRecorder:
             if self._closed:
                 return
             ch = self._channel("/can", "hil.can_frame", _CAN_SCHEMA)
-            self._w.add_message(ch, t_ns, json.dumps(rec).encode(), t_ns)
+            self._w.add_message(ch, t_ns, _json(rec), t_ns)
             self.messages += 1
 
     def flush(self) -> None:
