@@ -451,11 +451,14 @@ class ActuatorDriver:
         jitter: JitterConfig | Mapping[str, Any] | None = None,
         initial: tuple[float, float, float] | None = None,
         protocol: Profile | Mapping[str, Any] | str | None = None,
+        jitter_heartbeat: bool = True,
     ) -> None:
         """``initial`` = (n, delta_s, delta_r) the actuators are at when the driver starts
         (the limiter ramps from there); default at rest. ``protocol``: what each device
         speaks (a :class:`drivers.protocol.Profile`, a ``protocol`` table, a name, or None
-        for the rig's DBC)."""
+        for the rig's DBC). ``jitter_heartbeat=False``: heartbeats bypass the jitter schedule
+        (released when produced, after the step's other frames) — the lockstep rig's step
+        mark, which must close the step it belongs to; commands are still delayed."""
         if config is None:
             config = DriverConfig()
         if not isinstance(config, DriverConfig):
@@ -482,6 +485,7 @@ class ActuatorDriver:
         self.last_event: RxEvent | None = None
 
         self._sched = JitterSchedule(_jitter_config(jitter))
+        self._jitter_hb = bool(jitter_heartbeat)
         self._apply_config(config)
 
         n0, s0, r0 = (0.0, 0.0, 0.0) if initial is None else (float(v) for v in initial)
@@ -753,6 +757,7 @@ class ActuatorDriver:
             self._neutral(t)
         self._update_state(t)
         hb = self._next_hb
+        now: list[OutFrame] = []  # heartbeats that bypass the jitter (jitter_heartbeat=False)
         if hb is None or te >= hb:
             fl = self._flags
             frames = []
@@ -760,25 +765,33 @@ class ActuatorDriver:
                 if cod.has_heartbeat:
                     frames += cod.encode_heartbeat(t, self._state, int(fl.combined),
                                                      fl.channel_bits)
-            self._submit(t, frames, "heartbeat")
+            if self._jitter_hb:
+                self._submit(t, frames, "heartbeat")
+            else:
+                now = [OutFrame(t, fid, data, "heartbeat", t, ext) for fid, data, ext in frames]
+                self._count_produced(len(now), "heartbeat")
             p = cfg.heartbeat_period
             hb = t + p if hb is None else hb + p
             self._next_hb = hb if hb > te else t + p
         rel = self._sched.pop_due(te)
-        if not rel:
+        if not rel and not now:
             return []
-        c["frames.sent"] += len(rel)
-        return [OutFrame(r.t_release, r.payload[3], r.payload[0], r.payload[1], r.t_submit,
-                         r.payload[2]) for r in rel]
+        out = [OutFrame(r.t_release, r.payload[3], r.payload[0], r.payload[1], r.t_submit,
+                        r.payload[2]) for r in rel] + now
+        c["frames.sent"] += len(out)
+        return out
 
     def _submit(self, t: float, frames: list, kind: str) -> None:
         submit = self._sched.submit
         for fid, data, ext in frames:
             # the jitter keeps per-id order; an extended id is another id than a standard one
             submit(fid | (1 << 29) if ext else fid, t, (data, kind, ext, fid))
+        self._count_produced(len(frames), kind)
+
+    def _count_produced(self, n: int, kind: str) -> None:
         c = self._c
-        c["frames.produced"] += len(frames)
-        c["frames." + kind] += len(frames)
+        c["frames.produced"] += n
+        c["frames." + kind] += n
 
     def _neutral(self, t: float) -> None:
         self._apply(t, 0.0, (0.0, 0.0, 0.0, 0.0), "neutral")

@@ -60,10 +60,14 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     rig = scn.rig
     cfg, jit = driver_config(scn)
     _, act0 = initial_state(scn, scn.reference.desired(0.0))
-    drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn))
+    lockstep = rig.clock == "lockstep"
+    # lockstep: the heartbeat is the devices' end-of-step mark, so it must not be delayed
+    # into the next step; command frames are (a frame released during step k goes out with
+    # step k + 1's frames and acts from t_k+1 — delays are rounded up to the control step)
+    drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn),
+                         jitter_heartbeat=not lockstep)
     status_ids = {0, 1, 2, 3, 4}  # devices (ESC, FIN1..4) heard from in a lockstep step
     lock = threading.RLock()  # re-entered by a scheduled parameter set inside a step
-    lockstep = rig.clock == "lockstep"
     clock = RigClock(rig.time_scale)
     # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
     bus = open_bus(BusConfig.from_dict({**rig.can, "pace": rig.can.get("pace", not lockstep)}))

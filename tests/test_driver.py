@@ -676,3 +676,20 @@ def test_message_helpers_for_the_shells():
     assert m["stale"] is True
     with pytest.raises(DriverConfigError, match="jitter"):
         ActuatorDriver(jitter={"distribution": "nope"})
+
+
+def test_unjittered_heartbeat_leaves_when_produced_commands_still_delayed():
+    from drivers.driver import ActuatorDriver
+    from drivers.jitter import JitterConfig
+
+    jit = JitterConfig(distribution="constant", delay=0.05)
+    for flag, hb_t in ((True, 0.05), (False, 0.0)):
+        d = ActuatorDriver(jitter=jit, jitter_heartbeat=flag)
+        d.command(0.0, 100.0, 0.0, 0.0, seq=0)
+        first = d.poll(0.0)
+        assert [f.kind for f in first] == ([] if flag else ["heartbeat"])
+        later = d.poll(0.05)
+        assert {f.kind for f in later} == ({"command", "heartbeat"} if flag else {"command"})
+        hb = [f for f in first + later if f.kind == "heartbeat"][0]
+        assert hb.t_release == hb_t
+        assert d.counters["frames.heartbeat"] == 1 and d.counters["frames.sent"] == len(first + later)

@@ -231,3 +231,19 @@ def test_ctrl_c_stops_every_node_and_keeps_the_run(tmp_path):
     for pid in json.loads((tmp_path / "run" / "pids.json").read_text()).values():
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)  # every node we started has ended
+
+
+def test_lockstep_rig_with_jitter_closes_every_step_and_is_deterministic(tmp_path):
+    """Command frames are delayed (rounded up to the next step in lockstep); the heartbeat,
+    the devices' end-of-step mark, is not, so no step waits out its status timeout."""
+    jit = {"distribution": "uniform", "low": 0.0, "high": 0.3, "seed": 3}
+    scn = _scn(tmp_path, run={"duration": 20.0}, rig={"jitter": jit})
+    a = launch(scn, tmp_path / "a", progress=False)
+    b = launch(scn, tmp_path / "b", progress=False)
+    assert a.ok and b.ok, (a.summary["failed_nodes"], b.summary["failed_nodes"])
+    for r in (a, b):
+        c = r.summary["node_counters"]["driver"]
+        assert c.get("lockstep.status_timeouts", 0) == 0 and c["frames.command"] > 0
+    assert a.summary["table1_rms_m"] == b.summary["table1_rms_m"]
+    plain = run(_scn(tmp_path, run={"duration": 20.0})).summary["table1_rms_m"]["total"]
+    assert a.summary["table1_rms_m"]["total"] > plain + 0.005  # the delays did act
