@@ -490,6 +490,32 @@ def _raise_rcvbuf(sock: socket.socket) -> None:
             continue
 
 
+_SO_ATTACH_FILTER = 26  # Linux
+
+
+def _drop_own_port(sock: socket.socket, port: int) -> Any:
+    """Linux: a classic BPF socket filter dropping datagrams whose UDP source port is
+    ``port`` (this bus's own looped-back frames) in the kernel, so the receiver is not woken
+    for them. Returns the filter's buffer (keep it alive), or None where not supported —
+    the receive loop filters by source port anyway."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import struct
+
+    insns = [(0x28, 0, 0, 0),  # ldh [0]: UDP source port (the filter sees the UDP header)
+             (0x15, 0, 1, port),  # jeq #port: drop, else accept
+             (0x06, 0, 0, 0),  # ret #0
+             (0x06, 0, 0, 0xFFFFFFFF)]  # ret #-1: the whole datagram
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in insns))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
+                        struct.pack("HP", len(insns), ctypes.addressof(code)))
+    except OSError:
+        return None
+    return code
+
+
 class _PythonCanBackend(_Backend):
     """virtual and socketcan: python-can's own bus does everything."""
 
@@ -559,6 +585,7 @@ class _UdpBackend(_Backend):
             tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_LOOP, 1)
             tx.bind(("::", 0))
             self._own_port = tx.getsockname()[1]
+            self._filter = _drop_own_port(self._rx, self._own_port) if self._own else None
         except OSError as e:
             self.close()
             raise BusUnavailable(f"cannot set up udp_multicast sockets: {e}") from e

@@ -700,3 +700,18 @@ def test_add_parser_registers_can():
     assert can_cli.bus_config_from_args(args).interface == "virtual"
     assert can_cli.bus_config_from_args(ap.parse_args(["can", "decode", "x.log"])) == BusConfig()
 
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="socket filters are Linux's")
+def test_udp_own_frames_are_dropped_in_the_kernel():
+    """The bus's own looped-back datagrams never wake its receiver (a BPF filter on the source
+    port); the other receivers on the group still get every frame."""
+    cfg = BusConfig.from_dict({"interface": "udp_multicast", "channel": unique_udp_channel("own"),
+                               "port": free_port(), "pace": False})
+    with open_bus(cfg) as a, open_bus(cfg) as b:
+        for i in range(20):
+            a.send(0x100, bytes([i] * 8))
+        got = [b.recv(1.0) for _ in range(20)]
+        assert [f.data[0] for f in got] == list(range(20))
+        time.sleep(0.05)
+        assert select.select([a._backend._rx], [], [], 0)[0] == []  # nothing queued at all
