@@ -117,24 +117,30 @@ def _schedule_faults(bank: Any, cfg: Any, t: float, now: dict[str, Any]) -> None
             now[dev] = want
 
 
+def _start(scn: Scenario) -> tuple:
+    """What both command paths start from: controller params, period, sample count, the
+    reference at every sample, the dynamics, the sensors, the trimmed initial state and
+    actuators, and the controller's initial memory."""
+    cp = scn.controller
+    L = cp.period
+    K = int(math.floor(scn.duration / L + 1e-9)) + 1  # samples t = 0, L, ..., duration
+    darr = scn.reference.desired_array(np.arange(K) * L)
+    refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
+    s, act = initial_state(scn, refs[0])
+    mem = initial_memory(cp, n0=act.n, delta_s0=act.delta_s, delta_r0=act.delta_r)
+    return (cp, L, K, refs, make_derivatives(scn.vehicle), Sensors(scn.sensors, scn.seed, L),
+            s, act, mem)
+
+
 def run(scn: Scenario) -> SimResult:
     """Fly ``scn`` on its ``command_path``; see the module docstring."""
     if scn.command_path == "driver":
         return _run_driver(scn)
-    cp = scn.controller
-    L = cp.period
-    K = int(math.floor(scn.duration / L + 1e-9)) + 1  # samples t = 0, L, ..., duration
-    ts = np.arange(K) * L
-    darr = scn.reference.desired_array(ts)
-    refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
-    f = make_derivatives(scn.vehicle)
+    cp, L, K, refs, f, sensors, s, act, mem = _start(scn)
     ap = scn.actuators
     sub = scn.substeps
     h = L / sub
     cur = scn.current
-    sensors = Sensors(scn.sensors, scn.seed, L)
-    s, act = initial_state(scn, refs[0])
-    mem = initial_memory(cp, n0=act.n, delta_s0=act.delta_s, delta_r0=act.delta_r)
     rows = []
     schedule = list(scn.schedule)
     diverged = False
@@ -191,19 +197,10 @@ def _run_driver(scn: Scenario) -> SimResult:
     from .node_devices import device_config
     from .node_driver import driver_config, protocol_profile
 
-    cp = scn.controller
-    L = cp.period
-    K = int(math.floor(scn.duration / L + 1e-9)) + 1
-    ts = np.arange(K) * L
-    darr = scn.reference.desired_array(ts)
-    refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
-    f = make_derivatives(scn.vehicle)
+    cp, L, K, refs, f, sensors, s, act0, mem = _start(scn)
     sub = scn.substeps
     h = L / sub
     cur = scn.current
-    sensors = Sensors(scn.sensors, scn.seed, L)
-    s, act0 = initial_state(scn, refs[0])
-    mem = initial_memory(cp, n0=act0.n, delta_s0=act0.delta_s, delta_r0=act0.delta_r)
     dcfg, jit = driver_config(scn)
     drv = ActuatorDriver(dcfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn))
     bank = DeviceBank(device_config(scn), seed=scn.seed, t0=0.0, initial=act0,
