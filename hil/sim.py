@@ -184,11 +184,39 @@ def _result(scn: Scenario, rows: list, names: tuple[str, ...], diverged: bool, r
                         sensor_events={"dvl_dropouts": sensors.dvl_dropouts,
                                        "dvl_glitches": sensors.dvl_glitches})
     summary["command_path"] = scn.command_path
+    summary["param_changes"] = scheduled_changes(scn, float(cols["t"][-1]) if len(rows) else 0.0)
     if extra:
         summary.update(extra)
     summary["timing"] = {"wall_time_s": wall,
                          "real_time_factor": (cols["t"][-1] / wall) if wall > 0 else None}
     return SimResult(scn, cols, summary, wall)
+
+
+def scheduled_changes(scn: Scenario, t_end: float) -> list[dict[str, Any]]:
+    """The scenario's ``[[schedule]]`` as the rig's parameter events would report them (per
+    node: the step k and time it acts from, old -> new), for the summary and the report's
+    marks; changes after ``t_end`` (the run ended first) are left out."""
+    from .params import scenario_changes
+    from .scenario import _node_table
+
+    L = scn.controller.period
+    out: list[dict[str, Any]] = []
+    prev = scn
+    versions: dict[str, int] = {}
+    for (t, flat), (_, nxt) in zip(scn.schedule_sets, scn.schedule):
+        k = int(math.ceil(t / L - 1e-9))
+        if k * L > t_end + 1e-9:
+            break
+        per_node, _ = scenario_changes(flat)
+        for node, changes in per_node.items():
+            versions[node] = versions.get(node, 0) + 1
+            old = _node_table(node, prev).get(list(changes))
+            out.append({"t": k * L, "k": k, "node": node, "who": "schedule",
+                        "source": "schedule", "outcome": "accepted",
+                        "version": versions[node], "old": old, "new": dict(changes),
+                        "refused": {}})
+        prev = nxt
+    return out
 
 
 def _run_driver(scn: Scenario) -> SimResult:

@@ -518,3 +518,21 @@ def test_sim_applies_scheduled_sensor_and_device_changes_from_their_step():
         3 * abs(plain["meas_x"][k:] - plain["x"][k:]).mean()
     assert (plain["act_delta_r"][:k + 1] == sched["act_delta_r"][:k + 1]).all()
     assert not (plain["act_delta_r"][k + 5:] == sched["act_delta_r"][k + 5:]).all()
+
+
+def test_sim_summary_lists_scheduled_changes_and_the_report_marks_them(tmp_path):
+    from hil.report import _changes, write_report
+    from hil.rundir import write_run
+    from hil.sim import run
+
+    scn = load_scenario("figure8", {"run": {"duration": 30.0}, "schedule": [
+        {"t": 10.05, "set": {"controller.gains.K_y": 0.3}},
+        {"t": 50.0, "set": {"current.speed": 0.2}}]})  # after the end: not listed
+    res = run(scn)
+    ch = res.summary["param_changes"]
+    assert ch == [{"t": pytest.approx(10.1), "k": 101, "node": "controller", "who": "schedule",
+                   "source": "schedule", "outcome": "accepted", "version": 1,
+                   "old": {"K_y": 0.216}, "new": {"K_y": 0.3}, "refused": {}}]
+    write_run(tmp_path, scn.raw, res.summary, res.columns)
+    assert _changes(tmp_path) == [(pytest.approx(10.1), "controller: K_y=0.3")]
+    assert len(write_report(tmp_path)) == 5
