@@ -189,6 +189,21 @@ class Node:
             time.sleep(0.01)
         return False
 
+    def alive_nodes(self, timeout: float = 1.0) -> set[str]:
+        """Names of the nodes whose liveliness token this session sees now (a zenoh error
+        means nobody answered: the empty set)."""
+        out = set()
+        try:
+            for reply in self.session.liveliness().get(alive_key(self.vehicle, "*"),
+                                                       timeout=timeout):
+                try:
+                    out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+                except Exception:
+                    pass
+        except Exception:
+            pass
+        return out
+
     # -- subscribing ---------------------------------------------------------------------
     def subscribe(self, node: str, name: str, callback: Callable[[dict[str, Any]], None]) -> None:
         """Decode, count and hand valid messages to ``callback``; bad ones are counted and

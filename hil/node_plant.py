@@ -149,18 +149,10 @@ def run_plant(scn: Any, run_dir: Path | None = None, duration: float | None = No
 def _wait_peers(node: Node, peers: tuple[str, ...], timeout: float) -> bool:
     """Wait until the other nodes' liveliness tokens are up and our topics have subscribers
     (a put right after the other side subscribed is otherwise lost)."""
-    from .topics import alive_key
-
     end = time.monotonic() + timeout
     need = set(peers)
     while time.monotonic() < end and not node.stop.is_set():
-        alive = set()
-        for reply in node.session.liveliness().get(alive_key(node.vehicle, "*"), timeout=1.0):
-            try:
-                alive.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-            except Exception:
-                pass
-        if need <= alive:
+        if need <= node.alive_nodes(1.0):
             break
         time.sleep(0.05)
     else:

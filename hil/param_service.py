@@ -205,29 +205,13 @@ class ParamClient:
                 return False
             time.sleep(0.05)
 
-    def alive(self) -> set[str]:
-        """Nodes whose liveliness token this session sees."""
-        from .topics import alive_key
-
-        out = set()
-        try:
-            for reply in self.node.session.liveliness().get(alive_key(self.vehicle, "*"),
-                                                            timeout=min(self.timeout, 1.0)):
-                try:
-                    out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
-                except Exception:
-                    pass
-        except Exception:
-            pass
-        return out
-
     def _unreachable(self, what: str, node: str | None = None) -> ParamServiceError:
         if not self.connected(0.0):
             return ParamServiceError(
                 f"{what}: no rig node reachable at {self._endpoints} — the rig is not running "
                 f"there, or it refused this session (secure profile: check the user and "
                 f"password, e.g. HIL_ZENOH_USER / HIL_ZENOH_PASSWORD or --credentials)")
-        alive = self.alive()
+        alive = self.node.alive_nodes(min(self.timeout, 1.0))
         if (node is None and alive) or (node is not None and node in alive):
             return ParamServiceError(
                 f"{what}: NOT ALLOWED — {node or 'the rig'} is running (its liveliness token "
