@@ -61,6 +61,7 @@ from plant.actuators import ActuatorParams, Actuators, lag_rate
 __all__ = [
     "DEVICES",
     "FAULT_MODES",
+    "FAULT_PARAMS",
     "DeviceConfigError",
     "FaultSpec",
     "DeviceConfig",
@@ -75,7 +76,7 @@ FAULT_MODES = ("none", "stuck", "no_reply", "late_reply", "corrupt", "overtemp",
 CORRUPT_KINDS = ("checksum", "counter", "random")
 
 # Parameters each fault mode uses; the others must keep their defaults.
-_FAULT_PARAMS = {
+FAULT_PARAMS = {
     "none": (),
     "stuck": ("silent",),
     "no_reply": (),
@@ -120,7 +121,7 @@ class FaultSpec:
     def __post_init__(self) -> None:
         if not isinstance(self.mode, str) or self.mode not in FAULT_MODES:
             raise DeviceConfigError(f"fault mode must be one of {FAULT_MODES}, got {self.mode!r}")
-        used = _FAULT_PARAMS[self.mode]
+        used = FAULT_PARAMS[self.mode]
         for f in fields(self):
             if f.name != "mode" and f.name not in used and getattr(self, f.name) != f.default:
                 raise DeviceConfigError(
@@ -137,6 +138,11 @@ class FaultSpec:
         _number("ramp", self.ramp, positive=True)
         if not isinstance(self.silent, bool):
             raise DeviceConfigError(f"silent must be a bool, got {self.silent!r}")
+
+    def params(self) -> dict[str, Any]:
+        """The parameters of this fault's mode: ``DeviceBank.set_fault(dev, spec.mode,
+        **spec.params())`` installs exactly this spec."""
+        return {name: getattr(self, name) for name in FAULT_PARAMS[self.mode]}
 
 
 def _fault_spec(device: str, spec: Any) -> FaultSpec:

@@ -42,6 +42,7 @@ import numpy as np
 
 __all__ = [
     "DISTRIBUTIONS",
+    "DISTRIBUTION_PARAMS",
     "JitterConfigError",
     "JitterConfig",
     "JitterStats",
@@ -53,7 +54,7 @@ __all__ = [
 DISTRIBUTIONS = ("none", "constant", "uniform", "normal", "lognormal", "empirical")
 
 # Parameters each distribution uses; any other distribution parameter must keep its default.
-_PARAMS = {
+DISTRIBUTION_PARAMS = {
     "none": (),
     "constant": ("delay",),
     "uniform": ("low", "high"),
@@ -136,8 +137,8 @@ class JitterConfig:
             value = getattr(self, name)
             if name != "samples":
                 _real(name, value)
-            if name not in _PARAMS[d] and value != defaults[name]:
-                used = ", ".join(_PARAMS[d]) or "no parameters"
+            if name not in DISTRIBUTION_PARAMS[d] and value != defaults[name]:
+                used = ", ".join(DISTRIBUTION_PARAMS[d]) or "no parameters"
                 raise JitterConfigError(
                     f"{name} is not used by distribution {d!r} (it uses {used})"
                 )

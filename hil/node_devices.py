@@ -67,10 +67,8 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
             with plock:
                 faults, pend["faults"] = pend["faults"], None
             for dev, spec in (faults or {}).items():
-                kw = {f: getattr(spec, f) for f in ("delay", "corrupt", "prob", "ramp", "silent")
-                      if getattr(spec, f) != getattr(type(spec)(), f)}
                 try:
-                    bank.set_fault(dev, spec.mode, t=t, **kw)
+                    bank.set_fault(dev, spec.mode, t=t, **spec.params())
                 except Exception:
                     node.count("param.install_errors")
 

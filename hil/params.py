@@ -20,6 +20,10 @@ import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
+from drivers.devices import CORRUPT_KINDS, FAULT_MODES as _FAULT_MODES, FAULT_PARAMS
+from drivers.devices import DEVICES as _DEVS
+from drivers.jitter import DISTRIBUTION_PARAMS, DISTRIBUTIONS
+
 __all__ = ["ParamError", "ParamSpec", "SetResult", "ParamTable", "DECLARATIONS", "EFFECTS",
            "NODE_PARAMS", "controller_table", "plant_table", "driver_table", "devices_table",
            "scenario_changes", "to_scenario", "markdown_table", "spec"]
@@ -202,7 +206,7 @@ PLANT: tuple[ParamSpec, ...] = (
     _f("plant_rate", "Hz", 10.0, "integration rate", "run.plant_rate", effect="read_only"),
 )
 
-_JITTER_DISTS = ("none", "constant", "uniform", "normal", "lognormal")
+_JITTER_DISTS = tuple(d for d in DISTRIBUTIONS if d != "empirical")  # samples: scenario only
 DRIVER: tuple[ParamSpec, ...] = (
     *(ParamSpec(s.name, s.type, s.unit, s.default, s.doc + ", at the driver (within the "
                 "DBC's ceilings)", s.effect, s.lo, s.hi, s.lo_open, s.hi_open, s.choices,
@@ -227,8 +231,6 @@ DRIVER: tuple[ParamSpec, ...] = (
        "rig.driver.watchdog_timeout", effect="restart"),
 )
 
-_FAULT_MODES = ("none", "stuck", "no_reply", "late_reply", "corrupt", "overtemp", "bus_silence")
-_DEVS = ("esc", "fin1", "fin2", "fin3", "fin4")
 DEVICES: tuple[ParamSpec, ...] = tuple(
     spec for dev in _DEVS for spec in (
         _c(f"{dev}.fault", _FAULT_MODES if dev == "esc" else tuple(m for m in _FAULT_MODES
@@ -237,7 +239,7 @@ DEVICES: tuple[ParamSpec, ...] = tuple(
            f"rig.devices.faults.{dev}.mode"),
         _f(f"{dev}.delay", "s", 0.0, "late_reply: status delay", f"rig.devices.faults.{dev}.delay",
            0.0, 10.0),
-        _c(f"{dev}.corrupt", ("checksum", "counter", "random"), "random",
+        _c(f"{dev}.corrupt", CORRUPT_KINDS, "random",
            "corrupt: what is corrupted", f"rig.devices.faults.{dev}.corrupt"),
         _f(f"{dev}.prob", "", 1.0, "corrupt: probability per status frame",
            f"rig.devices.faults.{dev}.prob", 0.0, 1.0),
@@ -246,8 +248,6 @@ DEVICES: tuple[ParamSpec, ...] = tuple(
         _b(f"{dev}.silent", False, "stuck: without the fault bit",
            f"rig.devices.faults.{dev}.silent"),
     ))
-_FAULT_USES = {"none": (), "stuck": ("silent",), "no_reply": (), "late_reply": ("delay",),
-               "corrupt": ("corrupt", "prob"), "overtemp": ("ramp",), "bus_silence": ()}
 
 DECLARATIONS: dict[str, tuple[ParamSpec, ...]] = {
     "controller": CONTROLLER, "plant": PLANT, "driver": DRIVER, "devices": DEVICES}
@@ -440,10 +440,8 @@ def driver_table(cfg: Any, jitter: Any, commit: Callable[[Any, dict], None] | No
                                   "thruster": thr, "fins": fins,
                                   "watchdog_timeout": v["watchdog_timeout"]})
         dist = v["jitter.distribution"]
-        used = {"none": (), "constant": ("delay",), "uniform": ("low", "high"),
-                "normal": ("mean", "std"), "lognormal": ("median", "sigma")}[dist]
         # parameters of other distributions are kept in the table but not passed on
-        kw = {k: v[f"jitter.{k}"] for k in used}
+        kw = {k: v[f"jitter.{k}"] for k in DISTRIBUTION_PARAMS[dist]}
         kw.update({k: v[f"jitter.{k}"] for k in ("drop_prob", "ge_p_good_to_bad",
                                                  "ge_p_bad_to_good", "ge_drop_bad")})
         return new_cfg, JitterConfig(distribution=dist, seed=jit.seed, **kw)
@@ -468,7 +466,7 @@ def devices_table(cfg: Any, commit: Callable[[Any, dict], None] | None = None) -
         out = {}
         for dev in _DEVS:
             mode = v[f"{dev}.fault"]
-            kw = {p: v[f"{dev}.{p}"] for p in _FAULT_USES[mode]}
+            kw = {p: v[f"{dev}.{p}"] for p in FAULT_PARAMS[mode]}
             if mode == "late_reply" and not kw["delay"] > 0:
                 raise ParamError(f"{dev}: late_reply needs {dev}.delay > 0")
             out[dev] = FaultSpec(mode=mode, **kw)

@@ -106,14 +106,12 @@ def initial_state(scn: Scenario, des: Desired) -> tuple[tuple[float, ...], Actua
 def _schedule_faults(bank: Any, cfg: Any, t: float, now: dict[str, Any]) -> None:
     """A scheduled change of device fault modes (rig.devices.faults.*): set what differs
     from ``now`` (device -> FaultSpec in force, updated)."""
-    from drivers.devices import FaultSpec
+    from drivers.devices import DEVICES, FaultSpec
 
-    for dev in ("esc", "fin1", "fin2", "fin3", "fin4"):
+    for dev in DEVICES:
         want = cfg.faults.get(dev) or FaultSpec()
         if now.get(dev, bank.config.faults.get(dev) or FaultSpec()) != want:
-            kw = {f: getattr(want, f) for f in ("delay", "corrupt", "prob", "ramp", "silent")
-                  if getattr(want, f) != getattr(FaultSpec(), f)}
-            bank.set_fault(dev, want.mode, t=t, **kw)
+            bank.set_fault(dev, want.mode, t=t, **want.params())
             now[dev] = want
 
 
