@@ -23,6 +23,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 from drivers.devices import CORRUPT_KINDS, FAULT_MODES as _FAULT_MODES, FAULT_PARAMS
 from drivers.devices import DEVICES as _DEVS
 from drivers.jitter import DISTRIBUTION_PARAMS, DISTRIBUTIONS
+from controller.gains import Gains
+from plant.sensors import SensorConfig
 
 __all__ = ["ParamError", "ParamSpec", "SetResult", "ParamTable", "DECLARATIONS", "EFFECTS",
            "NODE_PARAMS", "controller_table", "plant_table", "driver_table", "devices_table",
@@ -126,19 +128,19 @@ def _b(name: str, default: bool, doc: str, key: str, effect: str = "next_step") 
 
 # ----------------------------------------------------------------------------- declarations
 
-_GAIN_DOCS = {
-    "K_x": ("1/s^2", 1.0, "along-track position gain (p_cx)"),
-    "K_u": ("1/s", 2.0, "surge speed gain (p_cx)"),
-    "K_y": ("1/s^3", 0.216, "cross-track position gain (p_cy)"),
-    "K_psi": ("1/s^2", 1.08, "heading gain (p_cy)"),
-    "K_r": ("1/s", 1.8, "yaw-rate gain (p_cy)"),
-    "K_z": ("1/s^3", 0.125, "depth gain (p_cz)"),
-    "K_theta": ("1/s^2", 0.75, "pitch gain (p_cz)"),
-    "K_q": ("1/s", 1.5, "pitch-rate gain (p_cz)"),
-    "alpha_u": ("", 1.0, "alpha constant, surge (eq. 10)"),
-    "alpha_psi": ("", 1.5, "alpha constant, heading (eq. 11)"),
-    "alpha_theta": ("", 1.5, "alpha constant, pitch (eq. 12)"),
-    "alpha_r": ("", 1.5, "alpha constant, yaw rate"),
+_GAIN_DOCS = {  # unit, doc; the defaults are controller.gains.Gains'
+    "K_x": ("1/s^2", "along-track position gain (p_cx)"),
+    "K_u": ("1/s", "surge speed gain (p_cx)"),
+    "K_y": ("1/s^3", "cross-track position gain (p_cy)"),
+    "K_psi": ("1/s^2", "heading gain (p_cy)"),
+    "K_r": ("1/s", "yaw-rate gain (p_cy)"),
+    "K_z": ("1/s^3", "depth gain (p_cz)"),
+    "K_theta": ("1/s^2", "pitch gain (p_cz)"),
+    "K_q": ("1/s", "pitch-rate gain (p_cz)"),
+    "alpha_u": ("", "alpha constant, surge (eq. 10)"),
+    "alpha_psi": ("", "alpha constant, heading (eq. 11)"),
+    "alpha_theta": ("", "alpha constant, pitch (eq. 12)"),
+    "alpha_r": ("", "alpha constant, yaw rate"),
 }
 
 _LIMITS = (
@@ -158,7 +160,8 @@ _LIMITS = (
 )
 
 CONTROLLER: tuple[ParamSpec, ...] = (
-    *(_f(k, u, d, doc, f"controller.gains.{k}") for k, (u, d, doc) in _GAIN_DOCS.items()),
+    *(_f(k, u, getattr(Gains(), k), doc, f"controller.gains.{k}")
+      for k, (u, doc) in _GAIN_DOCS.items()),
     *(_f(f"m_{ax}", unit, None, f"inertial gain m_{ax} (default: {frac} x the true inertia)",
          f"controller.m_{ax}", 0.0, None, lo_open=True)
       for ax, unit, frac in (("u", "rpm^2 s^2/m", 0.2), ("q", "rad s^2/rad", 0.3),
@@ -179,28 +182,29 @@ CONTROLLER: tuple[ParamSpec, ...] = (
        effect="read_only"),
 )
 
+def _sensor(name: str, unit: str, doc: str, lo: float | None = 0.0, hi: float | None = None,
+            **kw: Any) -> ParamSpec:
+    """A sensor parameter (``sensors.<name>``); its default is plant.sensors.SensorConfig's."""
+    return _f(name, unit, getattr(SensorConfig(), name), doc, f"sensors.{name}", lo, hi, **kw)
+
+
 PLANT: tuple[ParamSpec, ...] = (
     _f("current_speed", "m/s", 0.1, "water current speed", "current.speed", 0.0, 5.0),
     _f("current_direction_deg", "deg", 45.0, "direction the current flows toward, from north",
        "current.direction_deg", -360.0, 360.0),
     _f("current_vertical", "m/s", 0.0, "vertical current (down positive)", "current.vertical",
        -1.0, 1.0),
-    _f("pos_std", "m", 0.05, "navigation position noise", "sensors.pos_std", 0.0, None),
-    _f("att_std", "rad", 0.003, "attitude noise", "sensors.att_std", 0.0, None),
-    _f("rate_std", "rad/s", 0.002, "gyro noise", "sensors.rate_std", 0.0, None),
-    _f("vel_std", "m/s", 0.01, "DVL noise per beam axis", "sensors.vel_std", 0.0, None),
-    _f("pos_bias_walk", "m/sqrt(s)", 0.0, "navigation drift", "sensors.pos_bias_walk", 0.0, None),
-    _f("rate_bias_walk", "rad/s/sqrt(s)", 0.0, "gyro bias drift", "sensors.rate_bias_walk",
-       0.0, None),
-    _f("dvl_dropout_rate", "1/s", 0.0, "DVL dropouts per second", "sensors.dvl_dropout_rate",
-       0.0, None),
-    _f("dvl_dropout_mean", "s", 1.0, "mean DVL dropout length", "sensors.dvl_dropout_mean",
-       0.0, None, lo_open=True),
-    _f("dvl_glitch_rate", "1/s", 0.0, "DVL glitches per second", "sensors.dvl_glitch_rate",
-       0.0, None),
-    _f("dvl_glitch_std", "m/s", 0.3, "size of a DVL glitch", "sensors.dvl_glitch_std", 0.0, None),
-    _f("dvl_glitch_samples", "samples", 3, "samples a DVL glitch lasts",
-       "sensors.dvl_glitch_samples", 0, 1000, type="int"),
+    _sensor("pos_std", "m", "navigation position noise"),
+    _sensor("att_std", "rad", "attitude noise"),
+    _sensor("rate_std", "rad/s", "gyro noise"),
+    _sensor("vel_std", "m/s", "DVL noise per beam axis"),
+    _sensor("pos_bias_walk", "m/sqrt(s)", "navigation drift"),
+    _sensor("rate_bias_walk", "rad/s/sqrt(s)", "gyro bias drift"),
+    _sensor("dvl_dropout_rate", "1/s", "DVL dropouts per second"),
+    _sensor("dvl_dropout_mean", "s", "mean DVL dropout length", lo_open=True),
+    _sensor("dvl_glitch_rate", "1/s", "DVL glitches per second"),
+    _sensor("dvl_glitch_std", "m/s", "size of a DVL glitch"),
+    _sensor("dvl_glitch_samples", "samples", "samples a DVL glitch lasts", 0, 1000, type="int"),
     _f("seed", "", 1, "random seed of the sensor noise", "run.seed", effect="read_only",
        type="int"),
     _f("plant_rate", "Hz", 10.0, "integration rate", "run.plant_rate", effect="read_only"),
@@ -377,8 +381,6 @@ def controller_table(cp: Any, commit: Callable[[Any, dict], None] | None = None)
     """Parameters of the controller; the object is a ``ControllerParams``."""
     from dataclasses import replace
 
-    from controller.gains import Gains
-
     values = {**cp.gains.as_dict(), "m_u": cp.m_u, "m_q": cp.m_q, "m_r": cp.m_r,
               "window": cp.window, "beta_u": cp.beta_u, "beta_q": cp.beta_q,
               "beta_r": cp.beta_r, "anti_windup": cp.anti_windup, "hold_steps": cp.hold_steps,
@@ -398,8 +400,6 @@ def controller_table(cp: Any, commit: Callable[[Any, dict], None] | None = None)
 def plant_table(scn: Any, commit: Callable[[Any, dict], None] | None = None) -> ParamTable:
     """Parameters of the plant; the object is ``(current NED tuple, SensorConfig)``."""
     from dataclasses import asdict
-
-    from plant.sensors import SensorConfig
 
     cur = scn.raw["current"]
     values = {"current_speed": float(cur["speed"]),
