@@ -31,6 +31,12 @@ def machine() -> str:
             f"{platform.python_version()}, numpy {npv}, {platform.system()} {platform.release()}")
 
 
+def pct(xs, q: float) -> float:
+    """The nearest-rank q-quantile of ``xs`` (NaN when empty)."""
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
+
+
 def write_section(key: str, title: str, body: str) -> None:
     DOC.parent.mkdir(exist_ok=True)
     text = DOC.read_text() if DOC.exists() else HEADER

@@ -16,16 +16,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import write_section  # noqa: E402
+from _report import pct as _pct, write_section  # noqa: E402
 
 from hil.param_service import ParamClient  # noqa: E402
 from hil.scenario import load_scenario  # noqa: E402
 from hil.testing import as_sets, isolated_rig  # noqa: E402
-
-
-def _pct(xs, q):
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))]
 
 
 def main() -> None:
