@@ -616,24 +616,13 @@ class FrameDecoder:
                 c["counter_gap"] += 1
         self._last_counter[layout.frame_id] = counter
         c["accepted"] += 1
-        signals: dict[str, Any] = {}
         plan = layout.dec
         if plan is not None:
-            # Fast path: fields cut out of one int (cantools' formulas, see _compile).
-            x = int.from_bytes(data, "little")
-            for sname, kind, shift, mask, sign, scale, offset, si in plan:
-                raw = (x >> shift) & mask
-                if kind == _BIT:
-                    signals[sname] = raw == 1
-                    continue
-                if raw & sign:
-                    raw -= sign << 1
-                if kind == _LIN:
-                    raw = raw * scale + offset
-                signals[sname] = raw * si if si != 1.0 else raw
+            signals = _unpack(plan, data, True)
             signals["Counter"] = counter
             return Decoded(layout.name, signals, t)
         values = layout.message.decode(data, decode_choices=False)
+        signals = {}
         for f in layout.fields:
             v = values[f.name]
             if f.is_bit:
@@ -644,6 +633,39 @@ class FrameDecoder:
                 signals[f.name] = v
         signals["Counter"] = counter
         return Decoded(layout.name, signals, t)
+
+    def dbc_signals(self, arbitration_id: int, data: bytes,
+                    is_extended_id: bool = False) -> tuple[str, dict[str, Any]] | None:
+        """(message name, every signal in DBC units, Counter and Checksum included) of a
+        frame of the DBC, as a bus monitor shows it; None for any other id or length.
+        Stateless and checks nothing (a recording keeps bad frames too): no counter moves."""
+        layout = None if is_extended_id else self._by_id.get(arbitration_id)
+        if layout is None or len(data) != FRAME_DLC:
+            return None
+        if layout.dec is None:
+            return layout.name, dict(layout.message.decode(bytes(data), decode_choices=False))
+        signals = _unpack(layout.dec, data, False)
+        signals["Counter"] = data[6] >> 4
+        signals["Checksum"] = data[7]
+        return layout.name, signals
+
+
+def _unpack(plan: tuple[tuple[Any, ...], ...], data: bytes, si: bool) -> dict[str, Any]:
+    """The fields of a compiled decode plan cut out of one int (cantools' formulas, see
+    _compile): in API units (``si``) or in the DBC's own."""
+    out: dict[str, Any] = {}
+    x = int.from_bytes(data, "little")
+    for sname, kind, shift, mask, sign, scale, offset, k in plan:
+        raw = (x >> shift) & mask
+        if kind == _BIT:
+            out[sname] = raw == 1
+            continue
+        if raw & sign:
+            raw -= sign << 1
+        if kind == _LIN:
+            raw = raw * scale + offset
+        out[sname] = raw * k if (si and k != 1.0) else raw
+    return out
 
 
 # --------------------------------------------------------------------------- fin mixing

@@ -38,7 +38,6 @@ import ipaddress
 import itertools
 import math
 import os
-import re
 import select
 import socket
 import sys
@@ -315,7 +314,33 @@ def crc15(data: bytes, crc: int = 0) -> int:
     return crc
 
 
-_RUNS = re.compile(r"0+|1+")
+def _stuff_tables() -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, ...], ...]]:
+    """The transmitter's stuffing as a state machine over (last bit, run length 0..4):
+    per bit, and per byte (MSB first). An entry is ``stuff bits << 4 | next state``;
+    state 0 is the start (no bit yet). A run reaching 5 adds a complementary stuff bit,
+    which starts the next run (length 1)."""
+    def after_bit(state: int, x: int) -> tuple[int, int]:
+        b, c = divmod(state, 5)
+        b, c = (b, c + 1) if (c and x == b) else (x, 1)
+        if c == 5:
+            return 1, (1 - b) * 5 + 1
+        return 0, b * 5 + c
+
+    per_bit = tuple((after_bit(s, 0), after_bit(s, 1)) for s in range(10))
+    per_byte = []
+    for s in range(10):
+        row = []
+        for v in range(256):
+            n, cur = 0, s
+            for i in range(7, -1, -1):
+                d, cur = per_bit[cur][(v >> i) & 1]
+                n += d
+            row.append(n << 4 | cur)
+        per_byte.append(tuple(row))
+    return per_bit, tuple(per_byte)
+
+
+_STUFF_BIT, _STUFF_BYTE = _stuff_tables()
 # CRC delimiter 1 + ACK slot 1 + ACK delimiter 1 + end of frame 7 + intermission 3.
 _TAIL_BITS = 13
 
@@ -362,14 +387,17 @@ def _frame_bits(arbitration_id: int, data: bytes, is_extended_id: bool) -> int:
     msg = (header << (8 * n)) | int.from_bytes(data, "big")
     crc = crc15(msg.to_bytes(pad_bytes + n, "big"))
     length = header_bits + 8 * n + 15
-    bits = format((msg << 15) | crc, f"0{length}b")
-    stuff = 0
-    carry = 0  # 1 when the last transmitted bit was a stuff bit equal to the next run's value
-    for m in _RUNS.finditer(bits):
-        run = m.end() - m.start() + carry
-        k = run // 5
-        stuff += k
-        carry = 1 if k and run % 5 == 0 else 0
+    seq = (msg << 15) | crc  # SOF..CRC, ``length`` bits
+    head = length % 8  # the bits before the first whole byte, one by one
+    stuff, state = 0, 0
+    for i in range(length - 1, length - 1 - head, -1):
+        d, state = _STUFF_BIT[state][(seq >> i) & 1]
+        stuff += d
+    table = _STUFF_BYTE
+    for v in (seq & ((1 << (length - head)) - 1)).to_bytes((length - head) // 8, "big"):
+        e = table[state][v]
+        stuff += e >> 4
+        state = e & 15
     return length + stuff + _TAIL_BITS
 
 

@@ -79,21 +79,20 @@ class McapRecorder:
         """One CAN frame, decoded by the rig's DBC when it is one of its (standard-id)
         frames; other protocols' frames (DroneCAN, VESC: extended ids) are recorded raw."""
         if self._db is None:
-            from drivers.codec import load_database
+            from drivers.codec import FrameDecoder
 
-            self._db = load_database()
+            self._db = FrameDecoder()
         name, signals = None, {}
         try:
-            if is_extended_id:
-                raise KeyError(arbitration_id)
-            m = self._db.get_message_by_frame_id(arbitration_id)
-            name = m.name
-            signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
-                       for k, v in m.decode(data, decode_choices=False).items()}
-        except Exception:  # unknown id or undecodable payload: record it raw
+            got = self._db.dbc_signals(arbitration_id, data, is_extended_id)
+            if got is not None:
+                name = got[0]
+                signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
+                           for k, v in got[1].items()}
+        except Exception:  # undecodable payload: record it raw
             pass
-        rec = {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data), "data": data.hex(), "name": name,
-               "signals": signals}
+        rec = {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data),
+               "data": data.hex(), "name": name, "signals": signals}
         with self._lock:
             if self._closed:
                 return

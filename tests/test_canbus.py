@@ -387,7 +387,8 @@ def test_frame_bits_matches_reference_and_bounds():
     for _ in range(3000):
         ext = rng.random() < 0.3
         ident = rng.randrange(0x20000000 if ext else 0x800)
-        data = rng.randbytes(rng.randrange(9))
+        # long runs of equal bits too (0x00/0xFF bytes): they are where stuffing happens
+        data = bytes(rng.choice((0, 0xFF, rng.randrange(256))) for _ in range(rng.randrange(9)))
         n = len(data)
         bits = frame_bits(ident, data, ext)
         assert bits == len(_reference_bits(ident, data, ext)) + 13

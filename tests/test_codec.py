@@ -905,3 +905,26 @@ def test_odd_layouts_encode_and_decode_like_cantools(odd_db, data) -> None:
         assert a.signals["M"] == raw["M"] and a.signals["E"] == raw["E"]
         assert a.signals["C"] is bool(raw["C"]) and a.signals["B"] == raw["B"]
         assert a.signals["Angle"] == raw["Angle"] * DEG and a.signals["D"] == raw["D"]
+
+
+@settings(max_examples=400, deadline=None)
+@given(index=st.integers(0, 10), data=st.binary(min_size=8, max_size=8))
+def test_dbc_signals_equal_cantools_and_count_nothing(index: int, data: bytes) -> None:
+    """The recorder's view of a frame (DBC units, Counter and Checksum included) is
+    cantools' decode of it, for any payload, and checks nothing (no counter moves)."""
+    dec = FrameDecoder()
+    msg = dec.database.messages[index % len(dec.database.messages)]
+    before = dict(dec.counters)
+    name, got = dec.dbc_signals(msg.frame_id, data)
+    want = msg.decode(data, decode_choices=False)
+    assert name == msg.name and set(got) == set(want)
+    assert all(float(got[k]) == float(want[k]) for k in want)
+    assert dec.counters == before
+
+
+def test_dbc_signals_of_other_frames_is_none() -> None:
+    dec = FrameDecoder()
+    esc = dec.database.get_message_by_name("ESC_Command").frame_id
+    assert dec.dbc_signals(0x7FF, bytes(8)) is None  # not in the DBC
+    assert dec.dbc_signals(esc, bytes(8), is_extended_id=True) is None  # DroneCAN / VESC
+    assert dec.dbc_signals(esc, bytes(7)) is None  # wrong length
