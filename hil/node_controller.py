@@ -49,7 +49,8 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
     L = cp.period
     clock = RigClock(rig.time_scale)
     lockstep = rig.clock == "lockstep"
-    reaction: list[float] = []
+    reaction: list[float] = []  # wall clock: nav published -> its command published
+    arrival: list[float] = []  # wall clock: nav published -> received by this node
     with Node("controller", rig) as node:
         install_stop_handlers(node.stop)
         # live parameters: a set lands under the step lock, i.e. between two steps, and acts
@@ -91,6 +92,8 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                 reaction.append(time.monotonic() - nav["t_pub"])
 
         def on_nav(nav: dict[str, Any]) -> None:
+            if not lockstep:  # the first hop of the chain: nav published -> received here
+                arrival.append(time.monotonic() - nav["t_pub"])
             with lock:
                 if box["nav"] is not None:
                     node.count("nav_overrun")  # the previous sample never got its step
@@ -115,6 +118,7 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
                 break
             if time.monotonic() >= next_diag:
                 node.stats["steps"] = box["steps"]
+                node.stats.update(_percentiles("latency_nav_to_controller_s", arrival))
                 node.stats.update(_percentiles("reaction_nav_to_command_s", reaction))
                 node.publish_diag(clock.now())
                 next_diag = time.monotonic() + 1.0

@@ -72,11 +72,11 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
     bus = open_bus(BusConfig.from_dict({**rig.can, "pace": rig.can.get("pace", not lockstep)}))
     capture = CaptureWriter(run_dir / "can.log") if (run_dir and rig.capture) else None
-    latencies: list[float] = []
+    latencies: list[float] = []  # wall clock: nav published -> first frame of its command
+    arrivals: list[float] = []  # wall clock: nav published -> its command received here
     with bus, Node("driver", rig) as node:
         install_stop_handlers(node.stop)
-        st: dict[str, Any] = {"last_fb": -math.inf, "tick": None, "cmd": {}, "seen": set(),
-                              "wait_status": False, "step_t": 0.0, "next_k": 0}
+        st: dict[str, Any] = {"last_fb": -math.inf, "next_k": 0}
         cv = threading.Condition(lock)
 
         def commit(obj: Any, _changed: dict) -> None:
@@ -120,10 +120,10 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
 
         def on_command(msg: dict[str, Any]) -> None:
             if lockstep:
-                with cv:
-                    st["cmd"][msg["k"]] = msg
-                    cv.notify_all()
+                step.on_command(msg)
                 return
+            # nav published -> its command here (the chain's second hop ends)
+            arrivals.append(time.monotonic() - msg["t_nav_pub"])
             with lock:  # frames leave in the core's order: taken and sent under one lock
                 scheduled(msg["t"])
                 frames, applied = apply(clock.now(), msg)
@@ -132,30 +132,17 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                 send(frames, msg["t_nav_pub"])
             node.publish("applied", applied)
 
-        def on_clock(msg: dict[str, Any]) -> None:
-            with cv:
-                st["tick"] = msg
-                cv.notify_all()
-
-        node.subscribe("controller", "command", on_command)
-        if lockstep:
-            node.subscribe("plant", "clock", on_clock)
-
         def receive() -> None:
+            """Wall clock: the devices' status frames as they come, feedback at 50 Hz."""
             while not node.stop.is_set():
                 f = bus.recv(0.05)
                 if f is None:
                     continue
                 if capture:
                     capture.write(f, rx=True)
-                with cv:
-                    now = st["step_t"] + scn.controller.period if lockstep else clock.now()
-                    ev = drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
-                    if lockstep:
-                        if st["wait_status"] and ev.heard is not None:
-                            st["seen"].add(ev.heard)
-                            cv.notify_all()
-                        continue
+                with lock:
+                    now = clock.now()
+                    drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
                     fb = None
                     if now - st["last_fb"] >= FEEDBACK_PERIOD:
                         st["last_fb"] = now
@@ -163,19 +150,48 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                 if fb is not None:
                     node.publish("feedback", fb)
 
-        rx = threading.Thread(target=receive, name="driver-rx", daemon=True)
-        rx.start()
+        def collect_status(t_end_step: float) -> bool:
+            """Lockstep: read the devices' status frames of the step on the stepping thread
+            (no hand-off to a receiver thread: a step is one chain of wake-ups shorter) until
+            every device is heard from or ``STATUS_WAIT`` has passed. Frames that arrive
+            between steps wait in the socket and count for the next step."""
+            seen: set[int] = set()
+            end = time.monotonic() + STATUS_WAIT
+            while not node.stop.is_set():
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                f = bus.recv(min(left, 0.05))
+                if f is None:
+                    continue
+                if capture:
+                    capture.write(f, rx=True)
+                with lock:
+                    ev = drv.receive(t_end_step, f.arbitration_id, f.data, f.is_extended_id)
+                if ev.heard is not None:
+                    seen.add(ev.heard)
+                    if seen >= status_ids:
+                        return True
+            return False
+
+        step = _Lockstep(node, cv, st, drv, apply, send, collect_status, scn.controller.period,
+                         scheduled)
+        node.subscribe("controller", "command", on_command)
+        if lockstep:
+            node.subscribe("plant", "clock", step.on_clock)
+        rx = None
+        if not lockstep:
+            rx = threading.Thread(target=receive, name="driver-rx", daemon=True)
+            rx.start()
         node.state = drv.state_name
         next_diag = time.monotonic()
         t_end = None if duration is None else time.monotonic() + duration
-        done_k = -1
         try:
             while not node.stop.is_set():
                 if t_end is not None and time.monotonic() >= t_end:
                     break
                 if lockstep:
-                    done_k = _lockstep_step(node, cv, st, drv, apply, send, done_k, status_ids,
-                                            scn.controller.period, scheduled)
+                    step.run_once()
                 else:
                     now = clock.now()
                     with lock:
@@ -189,12 +205,14 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                         node.counters.update(drv.counters)
                         node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
                         node.stats.update(_percentiles("latency_nav_to_can_s", latencies))
+                        node.stats.update(_percentiles("latency_nav_to_driver_s", arrivals))
                         node.state = drv.state_name
                     node.publish_diag(clock.now())
                     next_diag = time.monotonic() + 1.0
         finally:
             node.stop.set()
-            rx.join(timeout=1.0)
+            if rx is not None:
+                rx.join(timeout=1.0)
             params.close()
             if capture:
                 capture.close()
@@ -207,51 +225,82 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     return 0
 
 
-def _lockstep_step(node: Node, cv: threading.Condition, st: dict, drv: ActuatorDriver,
-                   apply: Any, send: Any, done_k: int, status_ids: set, period: float,
-                   scheduled: Any) -> int:
-    """One lockstep step; returns the step index handled (or done_k if none was due).
+class _Lockstep:
+    """Lockstep stepping of the driver, on one thread. A step starts with its command (which
+    carries k and t: no need to wait for the clock) or, when the controller is silent, with
+    the clock tick plus ``COMMAND_WAIT`` (the watchdog then runs on simulated time); the
+    step's frames go out, heartbeat last, then the devices' status frames are read on the
+    same thread and ``feedback`` for step k is published.
 
-    A step starts with its command (which carries k and t: no need to wait for the clock)
-    or, when the controller is silent, with the clock tick plus ``COMMAND_WAIT``."""
-    with cv:
-        due = lambda: node.stop.is_set() or any(j > done_k for j in st["cmd"]) or (  # noqa: E731
-            st["tick"] is not None and st["tick"]["k"] > done_k)
-        cv.wait_for(due, timeout=0.1)
-        ready = [j for j in st["cmd"] if j > done_k]
-        if ready:
-            k = min(ready)
-            msg = st["cmd"].pop(k)
-            t = msg["t"]
-            stop = (st["tick"] is not None and st["tick"]["k"] == k and st["tick"]["stop"])
-        else:
-            tick = st["tick"]
-            if tick is None or tick["k"] <= done_k:
-                return done_k
-            k, t, stop = tick["k"], tick["t"], tick["stop"]
-            cv.wait_for(lambda: node.stop.is_set() or k in st["cmd"], timeout=COMMAND_WAIT)
-            msg = st["cmd"].pop(k, None)
-            if msg is None:
-                node.count("lockstep.command_timeouts")
-        for old in [j for j in st["cmd"] if j < k]:
-            st["cmd"].pop(old)
-        scheduled(t)  # the step's scheduled changes, then its command
-        frames, applied = (drv.poll(t), None) if msg is None else apply(t, msg)
-        st["next_k"] = k + 1
-        st["seen"] = set()
-        st["wait_status"] = True
-        st["step_t"] = t
-    send(frames)
-    if applied is not None:
-        node.publish("applied", applied)
-    if stop:
-        return k
-    with cv:
-        cv.wait_for(lambda: node.stop.is_set() or st["seen"] >= status_ids, timeout=STATUS_WAIT)
-        if not st["seen"] >= status_ids:
+    (Starting the step on the Zenoh thread that delivers the command, to save that hand-off,
+    was measured: no difference in the real-time factor within the run-to-run spread.)"""
+
+    def __init__(self, node: Node, cv: threading.Condition, st: dict, drv: ActuatorDriver,
+                 apply: Any, send: Any, collect_status: Any, period: float,
+                 scheduled: Any) -> None:
+        self.node, self.cv, self.st, self.drv = node, cv, st, drv
+        self.apply, self.send, self.collect_status = apply, send, collect_status
+        self.period, self.scheduled = period, scheduled
+        self.cmd: dict[int, dict[str, Any]] = {}  # commands not yet stepped, by k
+        self.tick: dict[str, Any] | None = None
+        self.done_k = -1  # the last step started
+
+    def on_clock(self, msg: dict[str, Any]) -> None:
+        with self.cv:
+            self.tick = msg
+            self.cv.notify_all()
+
+    def on_command(self, msg: dict[str, Any]) -> None:
+        with self.cv:
+            if msg["k"] <= self.done_k:
+                self.node.count("lockstep.late_commands")  # its step ran without it
+                return
+            self.cmd[msg["k"]] = msg
+            self.cv.notify_all()
+
+    def _start(self, k: int, t: float, msg: dict[str, Any] | None
+               ) -> tuple[list, dict[str, Any] | None, bool]:
+        """Step k's scheduled changes, then its command (or none: the watchdog runs) through
+        the driver core: its frames, its ``applied`` message and whether it is the last."""
+        for old in [j for j in self.cmd if j < k]:
+            self.cmd.pop(old)
+        self.scheduled(t)
+        frames, applied = (self.drv.poll(t), None) if msg is None else self.apply(t, msg)
+        self.st["next_k"] = k + 1
+        self.done_k = k
+        tick = self.tick
+        return frames, applied, tick is not None and tick["k"] == k and bool(tick["stop"])
+
+    def run_once(self) -> None:
+        """Wait for the next step (up to 0.1 s) and run it."""
+        node, cv = self.node, self.cv
+        with cv:
+            due = lambda: (node.stop.is_set()  # noqa: E731
+                           or any(j > self.done_k for j in self.cmd)
+                           or (self.tick is not None and self.tick["k"] > self.done_k))
+            cv.wait_for(due, timeout=0.1)
+            ready = [j for j in self.cmd if j > self.done_k]
+            tick = self.tick
+            if ready:
+                k = min(ready)
+                t, msg = self.cmd[k]["t"], self.cmd.pop(k)
+            elif tick is not None and tick["k"] > self.done_k:
+                k, t = tick["k"], tick["t"]
+                cv.wait_for(lambda: node.stop.is_set() or k in self.cmd, timeout=COMMAND_WAIT)
+                msg = self.cmd.pop(k, None)
+                if msg is None:
+                    node.count("lockstep.command_timeouts")
+            else:
+                return
+            frames, applied, stop = self._start(k, t, msg)
+        self.send(frames)
+        if applied is not None:
+            node.publish("applied", applied)
+        if stop:
+            return
+        if not self.collect_status(t + self.period):
             node.count("lockstep.status_timeouts")
-        st["wait_status"] = False
-        fb = drv.feedback(t + period).as_message(t + period, k=k)
-        node.state = drv.state_name
-    node.publish("feedback", fb)
-    return k
+        with cv:
+            fb = self.drv.feedback(t + self.period).as_message(t + self.period, k=k)
+            node.state = self.drv.state_name
+        node.publish("feedback", fb)
