@@ -870,9 +870,17 @@ class CaptureWriter:
         self._can = can
         self._channel: str | int = channel if suffix == ".log" else 1
         self._offset = time.time() - time.monotonic() if time_offset is None else time_offset
-        writer_cls = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter,
-                      ".blf": can.BLFWriter}[suffix]
-        self._writer = writer_cls(self.path)
+        # .log lines are formatted here (python-can's CanutilsLogWriter format, which its
+        # reader and candump's tools read): a frame costs a string and one write, not a
+        # can.Message and the writer's generic path (the driver writes 11 frames a step)
+        self._log = None
+        self._writer: Any = None
+        if suffix == ".log":
+            self._log = open(self.path, "w", encoding="ascii")
+            self._log_ch = f"can{channel}" if str(channel).isdigit() else str(channel)
+            self._first_t: float | None = None
+        else:
+            self._writer = {".asc": can.ASCWriter, ".blf": can.BLFWriter}[suffix](self.path)
         self._flush = suffix in _TEXT_FORMATS
         self._lock = threading.Lock()
         self._closed = False
@@ -880,6 +888,9 @@ class CaptureWriter:
 
     def write(self, frame: Frame, rx: bool | None = None) -> None:
         """Write one frame; ``rx`` overrides ``frame.is_rx`` (direction seen by this node)."""
+        if self._log is not None:
+            self._write_log(frame, frame.is_rx if rx is None else bool(rx))
+            return
         if rx is not None:
             frame = frame._replace(is_rx=bool(rx))
         msg = self._can.Message(timestamp=frame.t + self._offset,
@@ -894,6 +905,22 @@ class CaptureWriter:
                 self._writer.file.flush()
             self.frames_written += 1
 
+    def _write_log(self, frame: Frame, is_rx: bool) -> None:
+        t = frame.t + self._offset
+        ident = (f"{frame.arbitration_id:08X}" if frame.is_extended_id
+                 else f"{frame.arbitration_id:03X}")
+        with self._lock:
+            if self._closed:
+                raise BusClosedError(f"capture {self.path} is closed")
+            if self._first_t is None:
+                self._first_t = t
+            elif t < self._first_t:  # as python-can's writer: never before the first frame
+                t = self._first_t
+            self._log.write(f"({t:f}) {self._log_ch} {ident}#{bytes(frame.data).hex().upper()}"
+                            f" {'R' if is_rx else 'T'}\n")
+            self._log.flush()
+            self.frames_written += 1
+
     def write_sent(self, arbitration_id: int, data: bytes, is_extended_id: bool = False,
                    t: float | None = None) -> None:
         """Write a frame this node sent, stamped ``t`` (default: ``time.monotonic()`` now).
@@ -905,7 +932,10 @@ class CaptureWriter:
         with self._lock:
             if not self._closed:
                 self._closed = True
-                self._writer.stop()
+                if self._log is not None:
+                    self._log.close()
+                else:
+                    self._writer.stop()
 
     def __enter__(self) -> CaptureWriter:
         return self

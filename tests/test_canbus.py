@@ -716,3 +716,31 @@ def test_udp_own_frames_are_dropped_in_the_kernel():
         assert [f.data[0] for f in got] == list(range(20))
         time.sleep(0.05)
         assert select.select([a._backend._rx], [], [], 0)[0] == []  # nothing queued at all
+
+
+def test_capture_log_is_python_cans_format_byte_for_byte(tmp_path):
+    """The .log lines are formatted by the rig: they must be what python-can's
+    CanutilsLogWriter writes (so its reader and candump's tools read them), frame for frame,
+    including a timestamp earlier than the first (clamped to it)."""
+    import can
+
+    rng = random.Random(5)
+    frames = []
+    for i in range(500):
+        ext = rng.random() < 0.3
+        frames.append(Frame(50.0 + i * 1e-3 - (0.2 if i == 9 else 0.0),
+                            rng.randrange(0x20000000 if ext else 0x800),
+                            rng.randbytes(rng.randrange(9)), ext, rng.random() < 0.5))
+    with CaptureWriter(tmp_path / "rig.log", time_offset=1.7e9) as cw:
+        for f in frames:
+            cw.write(f)
+    ref = can.CanutilsLogWriter(tmp_path / "ref.log")
+    for f in frames:
+        ref.on_message_received(can.Message(
+            timestamp=f.t + 1.7e9, arbitration_id=f.arbitration_id, data=f.data,
+            is_extended_id=f.is_extended_id, is_rx=f.is_rx, channel="can0", is_fd=False))
+    ref.stop()
+    assert (tmp_path / "rig.log").read_text() == (tmp_path / "ref.log").read_text()
+    back = read_capture(tmp_path / "rig.log")
+    assert [(f.arbitration_id, f.data, f.is_extended_id, f.is_rx) for f in back] == \
+        [(f.arbitration_id, f.data, f.is_extended_id, f.is_rx) for f in frames]
