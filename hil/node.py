@@ -114,8 +114,13 @@ class Node:
         eps = rig.endpoints()
         mine = [eps[name]] if (listen and name in eps) else []
         others = [e for n, e in eps.items() if n != name]
-        over = dict(rig.zenoh)
-        if rig.secure and (name in NODES or name == "launcher"):
+        # The rig's own processes wait for what they need explicitly (liveliness of the peers,
+        # a matching subscriber before the first put), so their session need not wait for
+        # scouted peers at open (zenoh's 0.5 s); a client that queries at once keeps it.
+        rig_process = name in NODES or name == "launcher"
+        over = {"open/return_conditions/connect_scouted": False} if rig_process else {}
+        over.update(rig.zenoh)
+        if rig.secure and rig_process:
             from .secure import node_overrides  # what the scenario's zenoh keys say wins
 
             over = {**node_overrides(rig.secure, rig.vehicle, listening=bool(mine)), **over}

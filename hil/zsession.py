@@ -3,8 +3,10 @@
     built-in default  <  JSON5 file (--zenoh-config)  <  --zenoh KEY=VALUE overrides
 
 Built-in default: peer mode, multicast scouting OFF, explicit ``tcp/127.0.0.1`` listen/connect
-endpoints, a 1 s lease (a hung peer is noticed within about a second). Real multi-host set-ups
-give their own endpoints, mode or routers in the file or the overrides.
+endpoints, a 1 s lease (a hung peer is noticed within about a second), and a connect retry
+that starts at 50 ms (zenoh's own starts at 1 s: a rig whose processes come up within a
+second of each other would wait for it). Real multi-host set-ups give their own endpoints,
+mode or routers in the file or the overrides.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Any, Iterable, Mapping
 __all__ = ["ZenohConfigError", "make_config", "open_session", "node_endpoints", "LEASE_MS"]
 
 LEASE_MS = 1000
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
 
 
 class ZenohConfigError(ValueError):
@@ -46,6 +49,7 @@ def make_config(listen: list[str], connect: list[str], file: str | Path | None =
         "listen/endpoints": list(listen),
         "connect/endpoints": list(connect),
         "transport/link/tx/lease": LEASE_MS,
+        "connect/retry": CONNECT_RETRY,
     }
     if file is not None:  # what the file sets wins over the built-in defaults
         pristine = zenoh.Config()

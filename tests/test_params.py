@@ -391,8 +391,12 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     from hil.launch import launch
     from hil.param_service import ParamClient
 
+    DURATION = 100.0
+
     rig = isolated_rig(tmp_path.name)
-    scn = load_scenario("figure8", {"run": {"duration": 40.0}, "rig": rig})
+    # long enough (1001 steps, ~3 s at the rig's lockstep rate) that both sets land mid-run
+    scn = load_scenario("figure8", {"run": {"duration": DURATION}, "rig": rig})
+    steps = int(DURATION / scn.controller.period) + 1
     out: dict = {}
     th = threading.Thread(target=lambda: out.setdefault(
         "res", launch(scn, tmp_path / "live", progress=False)), daemon=True)
@@ -409,7 +413,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     assert good["outcome"] == "accepted" and good["version"] == 1
     assert good["old"] == {"K_y": 0.216, "K_psi": 1.08}  # the refused set changed nothing
     k = good["k"]
-    assert 60 <= k < 400
+    assert 60 <= k < steps - 1
     live, events = _commands(tmp_path / "live")
     assert [e["outcome"] for e in events if e["node"] == "controller"] == ["refused", "accepted"]
     assert [c["outcome"] for c in res.summary["param_changes"]] == ["refused", "accepted"]
@@ -418,7 +422,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     assert _changes(tmp_path / "live") == [(good["t"], "controller: K_y=0.3, K_psi=1.2")]
     assert len(write_report(tmp_path / "live")) == 5  # the change is marked on the time plots
 
-    replay = load_scenario("figure8", {"run": {"duration": 40.0}, "rig": isolated_rig("r"),
+    replay = load_scenario("figure8", {"run": {"duration": DURATION}, "rig": isolated_rig("r"),
                                        "schedule": [{"t": k * scn.controller.period, "set": {
                                            "controller.gains.K_y": 0.3,
                                            "controller.gains.K_psi": 1.2}}]})
@@ -426,9 +430,9 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     assert res2.ok
     sched, ev2 = _commands(tmp_path / "replay")
     assert [(e["source"], e["k"]) for e in ev2] == [("schedule", k)]
-    assert sorted(live) == sorted(sched) and len(live) == 401
+    assert sorted(live) == sorted(sched) and len(live) == steps
     assert all(live[j] == sched[j] for j in live)  # identical, step for step
-    plain = launch(load_scenario("figure8", {"run": {"duration": 40.0},
+    plain = launch(load_scenario("figure8", {"run": {"duration": DURATION},
                                              "rig": isolated_rig("p")}),
                    tmp_path / "plain", progress=False)
     base, _ = _commands(tmp_path / "plain")
