@@ -17,6 +17,39 @@ def test_builtin_default_is_loopback_peer_without_scouting():
     assert get(c, "listen/endpoints") == ["tcp/127.0.0.1:7450"]
     assert get(c, "connect/endpoints") == ["tcp/127.0.0.1:7451"]
     assert get(c, "transport/link/tx/lease") == 1000
+    assert get(c, "connect/retry")["period_init_ms"] == 50  # peers that come up late: soon
+
+
+def test_a_file_keeps_its_own_connect_retry(tmp_path):
+    f = tmp_path / "z.json5"
+    f.write_text('{ connect: { retry: { period_init_ms: 2000, period_max_ms: 8000,'
+                 ' period_increase_factor: 2 } } }')
+    c = make_config([], ["tcp/127.0.0.1:9"], file=f)
+    assert get(c, "connect/retry")["period_init_ms"] == 2000
+
+
+def test_rig_processes_open_without_waiting_clients_wait():
+    """The four nodes and the launcher wait for their peers themselves, so their session
+    opens at once; a client (hil param, hil status) keeps zenoh's wait for its peers. A
+    scenario's zenoh overrides still win."""
+    import time
+
+    from hil.node import Node, RigConfig
+    from hil.testing import free_tcp_base
+
+    rig = RigConfig(zenoh_port=free_tcp_base(4))
+    t0 = time.monotonic()
+    with Node("controller", rig):
+        t_node = time.monotonic() - t0
+    t0 = time.monotonic()
+    with Node("status", rig, listen=False):  # nobody listens: waits the whole scouting delay
+        t_client = time.monotonic() - t0
+    assert t_client >= 0.4 and t_node < t_client - 0.25
+    slow = RigConfig(zenoh_port=free_tcp_base(4),
+                     zenoh={"open/return_conditions/connect_scouted": True})
+    t0 = time.monotonic()
+    with Node("plant", slow):
+        assert time.monotonic() - t0 >= 0.3
 
 
 def test_file_then_overrides_precedence(tmp_path):
