@@ -87,6 +87,8 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
            start_timeout: float = 30.0) -> LaunchResult:
     rig = scn.rig
     run_dir.mkdir(parents=True, exist_ok=True)
+    for name in NODE_ORDER:  # a reused directory: only this run's final diags count
+        (run_dir / f"{name}-diag.json").unlink(missing_ok=True)
     scen_file = write_scenario(run_dir, scn.raw)
     rec = McapRecorder(run_dir / "run.mcap")
     col = _Collector()
@@ -255,6 +257,11 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
     to_disk.put(None)
     writer.join(timeout=30.0)
     rec.close()
+    for name in NODE_ORDER:  # a node's last counters, written as it stopped, over its last diag
+        try:
+            col.diag[name] = json.loads((run_dir / f"{name}-diag.json").read_text())
+        except (OSError, ValueError):
+            pass
     summary = _summary(scn, col, dec, reports, time.monotonic() - t_launch, run_dir)
     summary["interrupted"] = interrupted
     write_summary(run_dir, summary)

@@ -6,14 +6,16 @@ The shell reads the clock (``RigClock``); the pure cores it drives never do.
 
 from __future__ import annotations
 
+import json
 import signal
 import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from .messages import MESSAGES, TopicDecoder, encode
+from .messages import MESSAGES, TopicDecoder, encode, json_safe
 from .topics import NODES, alive_key, topic
 from .zsession import node_endpoints, open_session
 
@@ -176,13 +178,23 @@ class Node:
         t = topic(self.name, name)
         self.publisher(self.name, name).put(encode(t.message, values, **kw))
 
-    def publish_diag(self, t: float) -> None:
+    def publish_diag(self, t: float, final_to: Path | None = None) -> None:
+        """Publish counters and stats; ``final_to`` (the run directory, at the end of the run)
+        also writes them to ``<node>-diag.json`` there: a put just before the session closes
+        may never leave, and a lockstep lap can be shorter than the 1 s diag period."""
         with self._lock:
             counters = {**self.counters, **self.decoder.counters()}
             stats = dict(self.stats)
-        self.publish("diag", t=t, node=self.name, state=self.state,
-                     counters={k: float(v) for k, v in counters.items()},
-                     stats={k: float(v) for k, v in stats.items()})
+        msg = {"t": t, "node": self.name, "state": self.state,
+               "counters": {k: float(v) for k, v in counters.items()},
+               "stats": {k: float(v) for k, v in stats.items()}}
+        if final_to is not None:  # the file first: it is the record that cannot be lost
+            try:
+                (Path(final_to) / f"{self.name}-diag.json").write_text(
+                    json.dumps(json_safe(msg), indent=1) + "\n")
+            except OSError:  # a full disk must not fail the node's shutdown
+                msg["counters"]["diag.write_errors"] = 1.0
+        self.publish("diag", msg)
 
     def wait_matching(self, node: str, name: str, timeout: float) -> bool:
         """Wait until someone subscribes to our topic (early puts are lost otherwise)."""

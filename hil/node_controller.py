@@ -112,18 +112,23 @@ def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None
         node.subscribe("driver", "applied", on_applied)
         node.state = "active"
         t_end = None if duration is None else time.monotonic() + duration
+
+        def diag(final: bool = False) -> None:
+            node.stats["steps"] = box["steps"]
+            node.stats.update(_percentiles("latency_nav_to_controller_s", arrival))
+            node.stats.update(_percentiles("reaction_nav_to_command_s", reaction))
+            node.publish_diag(clock.now(), run_dir if final else None)
+
         next_diag = time.monotonic()
         while not node.stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
                 break
             if time.monotonic() >= next_diag:
-                node.stats["steps"] = box["steps"]
-                node.stats.update(_percentiles("latency_nav_to_controller_s", arrival))
-                node.stats.update(_percentiles("reaction_nav_to_command_s", reaction))
-                node.publish_diag(clock.now())
+                diag()
                 next_diag = time.monotonic() + 1.0
             with lock:
                 control()  # a lockstep step whose applied message is overdue
             node.stop.wait(0.05)
+        diag(final=True)  # the final counters, also to <run_dir>/controller-diag.json
         params.close()
     return 0

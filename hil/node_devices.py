@@ -79,9 +79,16 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
 
         if lockstep:
             node.subscribe("plant", "clock", on_clock)
+
+        def diag(t: float, final: bool = False) -> None:
+            node.counters.update(bank.counters)
+            node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
+            node.publish_diag(t, run_dir if final else None)
+
         node.state = "active"
         next_diag = time.monotonic()
         t_end = None if duration is None else time.monotonic() + duration
+        now = bank_t if lockstep else clock.now()
         while not node.stop.is_set():
             if t_end is not None and time.monotonic() >= t_end:
                 break
@@ -129,9 +136,8 @@ def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = 
                 for fr in bank.poll_frames(now):
                     bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
             if time.monotonic() >= next_diag:
-                node.counters.update(bank.counters)
-                node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
-                node.publish_diag(now)
+                diag(now)
                 next_diag = time.monotonic() + 1.0
+        diag(now, final=True)  # the final counters, also to <run_dir>/devices-diag.json
         params.close()
     return 0

@@ -183,6 +183,16 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
         if not lockstep:
             rx = threading.Thread(target=receive, name="driver-rx", daemon=True)
             rx.start()
+
+        def diag(final: bool = False) -> None:
+            with lock:
+                node.counters.update(drv.counters)
+                node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
+                node.stats.update(_percentiles("latency_nav_to_can_s", latencies))
+                node.stats.update(_percentiles("latency_nav_to_driver_s", arrivals))
+                node.state = drv.state_name
+            node.publish_diag(clock.now(), run_dir if final else None)
+
         node.state = drv.state_name
         next_diag = time.monotonic()
         t_end = None if duration is None else time.monotonic() + duration
@@ -201,18 +211,16 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                         send(frames)  # under the lock, as on_command's: no reordering
                     clock.sleep_until(min(deadline, now + 0.01), node.stop)
                 if time.monotonic() >= next_diag:
-                    with lock:
-                        node.counters.update(drv.counters)
-                        node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
-                        node.stats.update(_percentiles("latency_nav_to_can_s", latencies))
-                        node.stats.update(_percentiles("latency_nav_to_driver_s", arrivals))
-                        node.state = drv.state_name
-                    node.publish_diag(clock.now())
+                    diag()
                     next_diag = time.monotonic() + 1.0
         finally:
             node.stop.set()
             if rx is not None:
                 rx.join(timeout=1.0)
+            try:
+                diag(final=True)  # the final counters, also to <run_dir>/driver-diag.json
+            except Exception:
+                pass
             params.close()
             if capture:
                 capture.close()

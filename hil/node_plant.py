@@ -141,7 +141,7 @@ def run_plant(scn: Any, run_dir: Path | None = None, duration: float | None = No
                 node.stats.update(percentiles("tick_lateness_s", lateness))
                 node.publish_diag(t)
         node.stats.update({"lockstep_timeouts": timeouts})
-        node.publish_diag(K * L)
+        node.publish_diag(K * L, run_dir)  # the final one, also to <run_dir>/plant-diag.json
         params.close()
     return 0
 

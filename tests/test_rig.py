@@ -247,3 +247,17 @@ def test_lockstep_rig_with_jitter_closes_every_step_and_is_deterministic(tmp_pat
     assert a.summary["table1_rms_m"] == b.summary["table1_rms_m"]
     plain = run(_scn(tmp_path, run={"duration": 20.0})).summary["table1_rms_m"]["total"]
     assert a.summary["table1_rms_m"]["total"] > plain + 0.005  # the delays did act
+
+
+def test_summary_has_every_nodes_final_counters_even_for_a_short_lap(tmp_path):
+    """A lockstep lap shorter than the 1 s diag period: summary.json still has each node's
+    counters as they were when it stopped (<node>-diag.json), not an earlier diag message."""
+    scn = _scn(tmp_path, run={"duration": 5.0})
+    res = launch(scn, tmp_path / "short", progress=False)
+    assert res.ok, res.summary["failed_nodes"]
+    steps = int(round(5.0 / scn.controller.period)) + 1
+    assert res.summary["node_stats"]["controller"]["steps"] == steps
+    assert res.summary["node_counters"]["driver"]["frames.command"] == 5 * steps  # ESC + 4 fins
+    assert res.summary["node_counters"]["driver"]["commands.accepted"] == steps
+    for name in ("plant", "controller", "driver", "devices"):
+        assert (tmp_path / "short" / f"{name}-diag.json").is_file()
