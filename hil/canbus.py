@@ -868,7 +868,6 @@ class CaptureWriter:
             raise BusConfigError(f"capture file must end in {', '.join(_FORMATS)}, got "
                                  f"{self.path.name!r}")
         self._can = can
-        self._channel: str | int = channel if suffix == ".log" else 1
         self._offset = time.time() - time.monotonic() if time_offset is None else time_offset
         # .log lines are formatted here (python-can's CanutilsLogWriter format, which its
         # reader and candump's tools read): a frame costs a string and one write, not a
@@ -880,6 +879,7 @@ class CaptureWriter:
             self._log_ch = f"can{channel}" if str(channel).isdigit() else str(channel)
             self._first_t: float | None = None
         else:
+            self._channel = 1
             self._writer = {".asc": can.ASCWriter, ".blf": can.BLFWriter}[suffix](self.path)
         self._flush = suffix in _TEXT_FORMATS
         self._lock = threading.Lock()

@@ -24,7 +24,7 @@ import numpy as np
 
 from .messages import TopicDecoder
 from .metrics import summarize
-from .node import Node, install_stop_handlers
+from .node import Node, final_diag_path, install_stop_handlers
 from .record import McapRecorder
 from .rundir import write_scenario, write_summary, write_timeseries
 from .topics import TOPICS, alive_key, topic
@@ -88,7 +88,7 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
     rig = scn.rig
     run_dir.mkdir(parents=True, exist_ok=True)
     for name in NODE_ORDER:  # a reused directory: only this run's final diags count
-        (run_dir / f"{name}-diag.json").unlink(missing_ok=True)
+        final_diag_path(run_dir, name).unlink(missing_ok=True)
     scen_file = write_scenario(run_dir, scn.raw)
     rec = McapRecorder(run_dir / "run.mcap")
     col = _Collector()
@@ -259,7 +259,7 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
     rec.close()
     for name in NODE_ORDER:  # a node's last counters, written as it stopped, over its last diag
         try:
-            col.diag[name] = json.loads((run_dir / f"{name}-diag.json").read_text())
+            col.diag[name] = json.loads(final_diag_path(run_dir, name).read_text())
         except (OSError, ValueError):
             pass
     summary = _summary(scn, col, dec, reports, time.monotonic() - t_launch, run_dir)

@@ -20,7 +20,12 @@ from .topics import NODES, alive_key, topic
 from .zsession import node_endpoints, open_session
 
 __all__ = ["RigConfig", "RigConfigError", "Node", "RigClock", "install_stop_handlers",
-           "percentiles"]
+           "percentiles", "final_diag_path"]
+
+
+def final_diag_path(run_dir: Path, node: str) -> Path:
+    """Where a node leaves its last counters and stats as it stops (``Node.publish_diag``)."""
+    return Path(run_dir) / f"{node}-diag.json"
 
 
 class RigConfigError(ValueError):
@@ -190,7 +195,7 @@ class Node:
                "stats": {k: float(v) for k, v in stats.items()}}
         if final_to is not None:  # the file first: it is the record that cannot be lost
             try:
-                (Path(final_to) / f"{self.name}-diag.json").write_text(
+                final_diag_path(final_to, self.name).write_text(
                     json.dumps(json_safe(msg), indent=1) + "\n")
             except OSError:  # a full disk must not fail the node's shutdown
                 msg["counters"]["diag.write_errors"] = 1.0

@@ -77,7 +77,6 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
     with bus, Node("driver", rig) as node:
         install_stop_handlers(node.stop)
         st: dict[str, Any] = {"last_fb": -math.inf, "next_k": 0}
-        cv = threading.Condition(lock)
 
         def commit(obj: Any, _changed: dict) -> None:
             new_cfg, new_jit = obj
@@ -119,7 +118,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
             return drv.poll(now), applied
 
         def on_command(msg: dict[str, Any]) -> None:
-            if lockstep:
+            if step is not None:
                 step.on_command(msg)
                 return
             # nav published -> its command here (the chain's second hop ends)
@@ -174,10 +173,10 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
                         return True
             return False
 
-        step = _Lockstep(node, cv, st, drv, apply, send, collect_status, scn.controller.period,
-                         scheduled)
+        step = _Lockstep(node, threading.Condition(lock), st, drv, apply, send, collect_status,
+                         scn.controller.period, scheduled) if lockstep else None
         node.subscribe("controller", "command", on_command)
-        if lockstep:
+        if step is not None:
             node.subscribe("plant", "clock", step.on_clock)
         rx = None
         if not lockstep:
@@ -200,7 +199,7 @@ def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = N
             while not node.stop.is_set():
                 if t_end is not None and time.monotonic() >= t_end:
                     break
-                if lockstep:
+                if step is not None:
                     step.run_once()
                 else:
                     now = clock.now()

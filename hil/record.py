@@ -48,7 +48,7 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._closed = False
         self.messages = 0
-        self._db = None
+        self._decoder = None
 
     def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
         ch = self._channels.get(topic)
@@ -78,13 +78,13 @@ class McapRecorder:
                   is_extended_id: bool = False) -> None:
         """One CAN frame, decoded by the rig's DBC when it is one of its (standard-id)
         frames; other protocols' frames (DroneCAN, VESC: extended ids) are recorded raw."""
-        if self._db is None:
+        if self._decoder is None:
             from drivers.codec import FrameDecoder
 
-            self._db = FrameDecoder()
+            self._decoder = FrameDecoder()
         name, signals = None, {}
         try:
-            got = self._db.dbc_signals(arbitration_id, data, is_extended_id)
+            got = self._decoder.dbc_signals(arbitration_id, data, is_extended_id)
             if got is not None:
                 name = got[0]
                 signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
