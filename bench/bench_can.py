@@ -25,15 +25,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
+from drivers.bustiming import frame_bits
 from drivers.codec import FrameEncoder  # noqa: E402
-from hil.canbus import (  # noqa: E402
-    BusConfig,
-    frame_bits,
-    free_port,
-    open_bus,
-    sleep_until,
-    unique_udp_channel,
-)
+from hil.runtime import sleep_until
+from hil.transport.can.bus import open_bus
+from hil.transport.can.config import BusConfig, free_port, unique_udp_channel
 
 TARGET_RATE = 0.90  # fraction of the theoretical frame rate
 FLOOR_N = 5000  # bare datagrams for the latency floor
@@ -177,7 +173,7 @@ def body(r: dict) -> str:
     table = "\n".join(f"| {k} | {v} |" for k, v in rows)
     return f"""
 Driver process -> `udp_multicast` (interface-local `ff01::` group, hop limit 0) -> a receiving
-process, paced at {r['bitrate'] / 1e6:g} Mbit/s by `hil.canbus` (sleep to 200 µs before each
+process, paced at {r['bitrate'] / 1e6:g} Mbit/s by `hil.transport.can` (sleep to 200 µs before each
 slot, then busy-wait); {n:,} 8-byte DBC frames cycling through all 11 messages of `auv.dbc`,
 stuffed length {b.min()}-{b.max()} bits (mean {b.mean():.1f}) incl. 3-bit intermission.
 Run: `python bench/bench_can.py --frames {n}`.

@@ -16,10 +16,11 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import pct as _pct, write_section  # noqa: E402
+from _report import pct as _pct  # noqa: E402
+from _report import write_section
 
-from hil.param_service import ParamClient  # noqa: E402
-from hil.scenario import load_scenario  # noqa: E402
+from hil.params.client import ParamClient  # noqa: E402
+from hil.scenario.loader import load_scenario  # noqa: E402
 from hil.testing import as_sets, isolated_rig  # noqa: E402
 
 
@@ -70,7 +71,7 @@ def main() -> None:
                                  ("get one value", gets, ""),
                                  ("set unstable gains (refused, poles named)", refused, "")))
     body = f"""
-A `hil node controller` process and a client (`hil.param_service.ParamClient`) in the
+A `hil node controller` process and a client (`hil.params.client.ParamClient`) in the
 benchmark process, Zenoh peer-to-peer on loopback; every set is validated (types, ranges, the
 three characteristic polynomials' poles), applied under the step lock, versioned and
 published as an audit event before the reply. 1-minute load average {load0:.2f} at the start,

@@ -18,19 +18,20 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import socket
-import sys
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import pct as _pct, write_section  # noqa: E402
+from _report import pct as _pct  # noqa: E402
+from _report import write_section
 
-from hil.launch import launch  # noqa: E402
-from hil.record import read_mcap  # noqa: E402
-from hil.scenario import load_scenario  # noqa: E402
+from hil.rig.recorder import read_mcap  # noqa: E402
+from hil.rig.supervisor import launch  # noqa: E402
+from hil.scenario.loader import load_scenario  # noqa: E402
 from hil.testing import isolated_rig  # noqa: E402
 
 
@@ -95,7 +96,7 @@ def _zenoh_hop(me: str, eps: dict, last: bool, n: int, q: mp.Queue, stop: Any) -
 
     import zenoh
 
-    from hil.zsession import open_session
+    from hil.transport.session import open_session
 
     s = open_session([eps[me]], [e for k, e in eps.items() if k != me])
     lat: list[float] = []
@@ -121,7 +122,7 @@ def _zenoh_chain_floor(seconds: float) -> list[float]:
     import zenoh
 
     from hil.testing import free_tcp_base
-    from hil.zsession import open_session
+    from hil.transport.session import open_session
 
     base = free_tcp_base(3)
     eps = {k: f"tcp/127.0.0.1:{base + i}" for i, k in enumerate(("a", "b", "c"))}

@@ -19,8 +19,8 @@ from _report import write_section  # noqa: E402
 
 from controller.reference import Desired  # noqa: E402
 from controller.tde import initial_memory, step  # noqa: E402
-from hil.scenario import load_scenario  # noqa: E402
-from hil.sim import run  # noqa: E402
+from hil.scenario.loader import load_scenario  # noqa: E402
+from hil.sim.runner import run  # noqa: E402
 from plant.actuators import Actuators, actuators_at  # noqa: E402
 from plant.dynamics import make_derivatives, rk4_step  # noqa: E402
 from plant.sensors import Measurement  # noqa: E402
@@ -66,7 +66,7 @@ def main(repeats: int = 15) -> None:
 
     body = f"""
 Default scenario `figure8` ({sim_t:.1f} s simulated, controller {1 / cp.period:g} Hz, RK4 plant at
-{scn.plant_rate:g} Hz with exact actuator dynamics), {repeats} runs of `hil.sim.run` after one warm-up;
+{scn.plant_rate:g} Hz with exact actuator dynamics), {repeats} runs of `hil.sim.runner.run` after one warm-up;
 the loop only (loading, the reference table and writing the run directory excluded).
 
 | quantity | value | target |

@@ -2,7 +2,7 @@
 (`--quick`: 20 s runs, 16 of them, nothing written: checks the script itself).
 
 1. The target: a 256-run sweep (256 seeds) of the default scenario `figure8` (one 187.7 s lap
-   each, direct command path) on every core, timed end to end by `hil.sweep.execute` (pool
+   each, direct command path) on every core, timed end to end by `hil.sim.sweep.execute` (pool
    start, the runs, writing runs/points CSV + Parquet and the plots), best and median of
    ``--repeats`` sweeps. Target: <= 15 s wall on 2 cores (about 3,200x real time in aggregate).
 2. The same 16 seeds with `--jobs 1`, for the per-run cost and the parallel speed-up.
@@ -26,7 +26,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
-from hil.sweep import SweepSpec, execute, parse_grid  # noqa: E402
+from hil.sim.sweep import SweepSpec, execute, parse_grid  # noqa: E402
 
 
 def _load() -> str:
@@ -41,8 +41,8 @@ def _sweep(spec: SweepSpec) -> tuple[float, object]:
 
 
 def _single(sets: list[str]) -> dict:
-    from hil.scenario import load_scenario, parse_overrides
-    from hil.sim import run
+    from hil.scenario.loader import load_scenario, parse_overrides
+    from hil.sim.runner import run
 
     return run(load_scenario("figure8", parse_overrides(sets))).summary
 
@@ -127,8 +127,8 @@ def main() -> None:
 
     body = f"""
 `python bench/bench_sweep.py` ({args.repeats} sweeps of {args.runs} runs, then 16 runs serially,
-then the jitter sweep). Each sweep is timed end to end around `hil.sweep.execute`: pool start,
-every run (`load_scenario` + `hil.sim.run`), and writing `runs.csv`/`.parquet`,
+then the jitter sweep). Each sweep is timed end to end around `hil.sim.sweep.execute`: pool start,
+every run (`load_scenario` + `hil.sim.runner.run`), and writing `runs.csv`/`.parquet`,
 `points.csv`/`.parquet`, `sweep.json` and the plots. Load average (1/5/15 min)
 {'; '.join(loads)}.
 
@@ -147,7 +147,7 @@ rig.jitter.distribution=uniform --grid rig.jitter.high=0.0,0.1,0.3 --seeds 16`, 
 {wj:.2f} s wall for 48 runs on {jobs} workers ({per_run_drv * 1e3:.0f} ms of CPU per run: the driver
 core, the devices and a plant step split at every frame release); frames dropped by the
 schedule (stale: overtaken by a newer frame of the same id) per run: {min(drops)} to {max(drops)}.
-Each of the {len(rj.rows)} rows rerun alone (`hil.sim.run` of `load_scenario("figure8", its
+Each of the {len(rj.rows)} rows rerun alone (`hil.sim.runner.run` of `load_scenario("figure8", its
 overrides)`): **{same}/{len(rj.rows)} identical** in the four RMS errors, max error, rudder chatter and
 dropped frames (compared with `==`).
 

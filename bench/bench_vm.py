@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import write_section  # noqa: E402
 
-from hil import vm  # noqa: E402
+from hil.vm import guest as vm  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 BUDGET = 90.0  # s the in-guest part may add to the suite

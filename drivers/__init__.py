@@ -24,6 +24,8 @@ _EXPORTS = {
         "limit_fin",
     ),
     "codec": (
+        "Ceilings",
+        "hardware_ceilings",
         "CodecError",
         "Decoded",
         "DriverState",
@@ -43,7 +45,6 @@ _EXPORTS = {
     ),
     "driver": (
         "ActuatorDriver",
-        "Ceilings",
         "ChannelFlags",
         "CommandResult",
         "DriverConfig",
@@ -52,7 +53,6 @@ _EXPORTS = {
         "Feedback",
         "FinFaults",
         "OutFrame",
-        "hardware_ceilings",
     ),
     "devices": (
         "BankSnapshot",

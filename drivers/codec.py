@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 from enum import IntEnum
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -53,6 +54,9 @@ __all__ = [
     "FrameEncoder",
     "FrameDecoder",
     "load_database",
+    "Ceilings",
+    "hardware_ceilings",
+    "wire_field",
     "crc8_j1850",
     "frame_checksum",
     "mix_fins",
@@ -680,3 +684,37 @@ def mix_fins(delta_s: float, delta_r: float) -> tuple[float, float, float, float
 def unmix_fins(f1: float, f2: float, f3: float, f4: float) -> tuple[float, float]:
     """(FIN1..FIN4) angles -> (δ_s, δ_r): the average of each pair, rad."""
     return (0.5 * (f3 + f4), 0.5 * (f1 + f2))
+
+
+# --------------------------------------------------------------------------- ceilings
+
+
+class Ceilings(NamedTuple):
+    """Hardware ceilings and wire resolutions, read from the command fields of ``auv.dbc``."""
+
+    n_max: float  # rev/min: |ESC_Command.RPM_Setpoint| range
+    delta_max: float  # rad: |FINk_Command.Angle| range (smallest of the four)
+    n_resolution: float  # rev/min per bit
+    delta_resolution: float  # rad per bit (largest of the four)
+
+
+def wire_field(msg_name: str, sig_name: str) -> tuple[float, float, float]:
+    """(ceiling, resolution, SI per DBC unit) of a command field."""
+    sig = load_database().get_message_by_name(msg_name).get_signal_by_name(sig_name)
+    lo, hi = float(sig.minimum), float(sig.maximum)
+    # _SI_PER_DBC is the one place where API units differ from DBC units.
+    si = _SI_PER_DBC.get(sig_name, 1.0)
+    return min(abs(lo), abs(hi)), abs(float(sig.scale)), si
+
+
+@lru_cache(maxsize=1)
+def hardware_ceilings() -> Ceilings:
+    """The ceilings no configured limit may exceed (what the command fields can carry)."""
+    n_ceil, n_res, n_si = wire_field("ESC_Command", "RPM_Setpoint")
+    fins = [wire_field(fin_command_name(i), "Angle") for i in (1, 2, 3, 4)]
+    return Ceilings(
+        n_ceil * n_si,
+        min(c * si for c, _, si in fins),
+        n_res * n_si,
+        max(r * si for _, r, si in fins),
+    )

@@ -43,21 +43,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from numbers import Real
 from typing import Any, Mapping, NamedTuple
 
-from drivers import codec
 from drivers.codec import (
     CHANNEL_BITS,
+    Ceilings,
     DriverState,
     fin_command_name,
-    load_database,
+    hardware_ceilings,
+    wire_field,
     mix_fins,
     unmix_fins,
 )
 from drivers.jitter import JitterConfig, JitterConfigError, JitterSchedule, JitterStats
-from drivers.protocol import Profile, ProtocolConfigError, RxEvent, make_profile
 from drivers.limits import (
     ChannelState,
     FinLimits,
@@ -69,11 +68,11 @@ from drivers.limits import (
     limit_thruster,
     table_kwargs,
 )
+from drivers.protocol import Profile, ProtocolConfigError, RxEvent, make_profile
 
 __all__ = [
     "CHANNELS",
     "DEFAULT_FIN_MIX",
-    "Ceilings",
     "ChannelFlags",
     "CommandResult",
     "DriverConfig",
@@ -84,7 +83,6 @@ __all__ = [
     "OutFrame",
     "ActuatorDriver",
     "RxEvent",
-    "hardware_ceilings",
 ]
 
 # Channel names used in counters ("limits.<channel>.<limit>") and in ChannelFlags.
@@ -104,37 +102,6 @@ class DriverConfigError(ValueError):
 
 
 # --------------------------------------------------------------------------- ceilings
-
-
-class Ceilings(NamedTuple):
-    """Hardware ceilings and wire resolutions, read from the command fields of ``auv.dbc``."""
-
-    n_max: float  # rev/min: |ESC_Command.RPM_Setpoint| range
-    delta_max: float  # rad: |FINk_Command.Angle| range (smallest of the four)
-    n_resolution: float  # rev/min per bit
-    delta_resolution: float  # rad per bit (largest of the four)
-
-
-def _wire_field(msg_name: str, sig_name: str) -> tuple[float, float, float]:
-    """(ceiling, resolution, SI per DBC unit) of a command field."""
-    sig = load_database().get_message_by_name(msg_name).get_signal_by_name(sig_name)
-    lo, hi = float(sig.minimum), float(sig.maximum)
-    # codec._SI_PER_DBC is the one place where API units differ from DBC units.
-    si = codec._SI_PER_DBC.get(sig_name, 1.0)
-    return min(abs(lo), abs(hi)), abs(float(sig.scale)), si
-
-
-@lru_cache(maxsize=1)
-def hardware_ceilings() -> Ceilings:
-    """The ceilings no configured limit may exceed (what the command fields can carry)."""
-    n_ceil, n_res, n_si = _wire_field("ESC_Command", "RPM_Setpoint")
-    fins = [_wire_field(fin_command_name(i), "Angle") for i in (1, 2, 3, 4)]
-    return Ceilings(
-        n_ceil * n_si,
-        min(c * si for c, _, si in fins),
-        n_res * n_si,
-        max(r * si for _, r, si in fins),
-    )
 
 
 # --------------------------------------------------------------------------- config
@@ -463,7 +430,7 @@ class ActuatorDriver:
             config = DriverConfig()
         if not isinstance(config, DriverConfig):
             raise DriverConfigError(f"config must be a DriverConfig, got {config!r}")
-        wire = {_wire_field(fin_command_name(i), "Angle")[1:] for i in (1, 2, 3, 4)}
+        wire = {wire_field(fin_command_name(i), "Angle")[1:] for i in (1, 2, 3, 4)}
         if len(wire) != 1:  # the DBC quantization is shared by the four fins
             raise DriverConfigError("auv.dbc: the four FINk_Command.Angle fields must match")
         try:

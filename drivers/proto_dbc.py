@@ -58,11 +58,11 @@ class DbcDriverCodec(DriverCodec):
         self._heard = _status_ids()
         self._names = {fin_status_name(i): i for i in (1, 2, 3, 4)}
         self._names["ESC_Status"] = 0
-        from drivers.driver import _wire_field, hardware_ceilings
+        from drivers.codec import hardware_ceilings, wire_field
 
         ceil = hardware_ceilings()
         self._n_res = ceil.n_resolution
-        (self._f_res, self._f_si), = {_wire_field(fin_command_name(i), "Angle")[1:]
+        (self._f_res, self._f_si), = {wire_field(fin_command_name(i), "Angle")[1:]
                                       for i in (1, 2, 3, 4)}
         self._wire = Wire(ceil.n_max, ceil.n_resolution, ceil.delta_max, ceil.delta_resolution)
 

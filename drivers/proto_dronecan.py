@@ -257,7 +257,7 @@ class DroneCanDriverCodec(DriverCodec):
         # device node health: node id -> (health, vendor code)
         self._node: dict[int, tuple[int, int]] = {}
         self.esc_error_count: int | None = None
-        from drivers.driver import hardware_ceilings
+        from drivers.codec import hardware_ceilings
 
         ceil = hardware_ceilings()
         n_cap = float(_RPM_MAX) if cfg.esc_command == "rpm" else cfg.raw_full_scale_rpm

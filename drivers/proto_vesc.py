@@ -188,7 +188,7 @@ class VescDriverCodec(DriverCodec):
         self.cfg = cfg = config if config is not None else VescConfig()
         self.counters = dict.fromkeys(_RX_COUNTERS, 0)
         self._pp = cfg.pole_pairs
-        from drivers.driver import hardware_ceilings
+        from drivers.codec import hardware_ceilings
 
         ceil = hardware_ceilings()
         self._wire = Wire(min(ceil.n_max, cfg.max_erpm / cfg.pole_pairs), 1.0 / cfg.pole_pairs,

@@ -21,6 +21,7 @@ codec claims is *foreign* and counted. Nothing received raises.
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple
@@ -46,6 +47,32 @@ __all__ = [
 ]
 
 PROTOCOLS = ("dbc", "dronecan", "vesc")
+class ProtocolEntry(NamedTuple):
+    """Where a protocol profile lives: its module and the names of its classes in it."""
+
+    module: str
+    driver_codec: str  # a DriverCodec subclass
+    device_codec: str  # a DeviceCodec subclass
+    config: str | None = None  # its settings dataclass (the ``[rig.driver.protocol.<name>]`` table)
+
+
+# name -> implementation, imported on first use (dronecan is a large import): the one table
+# that names the concrete protocol modules; they import this module, never the other way
+PROTOCOLS: dict[str, ProtocolEntry] = {
+    "dbc": ProtocolEntry("drivers.proto_dbc", "DbcDriverCodec", "DbcDeviceCodec"),
+    "dronecan": ProtocolEntry("drivers.proto_dronecan", "DroneCanDriverCodec",
+                              "DroneCanDeviceCodec", "DroneCanConfig"),
+    "vesc": ProtocolEntry("drivers.proto_vesc", "VescDriverCodec", "VescDeviceCodec",
+                          "VescConfig"),
+}
+
+
+def _protocol_attr(kind: str, name: str | None) -> Any:
+    if name is None:
+        raise ProtocolConfigError(f"protocol {kind!r} has no settings table")
+    return getattr(importlib.import_module(PROTOCOLS[kind].module), name)
+
+
 ESC_PROTOCOLS = ("dbc", "dronecan", "vesc")
 FIN_PROTOCOLS = ("dbc", "dronecan")  # VESC is a motor controller: no servo commands
 
@@ -226,10 +253,7 @@ class DeviceCodec:
 
 
 def _sub_config(kind: str, value: Any) -> Any:
-    if kind == "dronecan":
-        from drivers.proto_dronecan import DroneCanConfig as cls
-    else:
-        from drivers.proto_vesc import VescConfig as cls
+    cls = _protocol_attr(kind, PROTOCOLS[kind].config)
     if isinstance(value, cls):
         return value
     if not isinstance(value, Mapping):
@@ -293,14 +317,8 @@ class ProtocolConfig:
 
 
 def _codec_classes(kind: str) -> tuple[type, type]:
-    if kind == "dbc":
-        from drivers.proto_dbc import DbcDeviceCodec, DbcDriverCodec
-        return DbcDriverCodec, DbcDeviceCodec
-    if kind == "dronecan":
-        from drivers.proto_dronecan import DroneCanDeviceCodec, DroneCanDriverCodec
-        return DroneCanDriverCodec, DroneCanDeviceCodec
-    from drivers.proto_vesc import VescDeviceCodec, VescDriverCodec
-    return VescDriverCodec, VescDeviceCodec
+    entry = PROTOCOLS[kind]
+    return _protocol_attr(kind, entry.driver_codec), _protocol_attr(kind, entry.device_codec)
 
 
 # Claim order: the most specific first; DBC last, as the catch-all that counts unknown ids.

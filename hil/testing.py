@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 import socket
 
-from .canbus import free_port, unique_udp_channel
+from hil.transport.can.config import free_port, unique_udp_channel
 
 __all__ = ["free_tcp_base", "isolated_rig"]
 

@@ -1,4 +1,4 @@
-"""hil.canbus and hil.can_cli: one behaviour suite per back-end, frame length, pacing, load,
+"""hil.transport.can and hil can: one behaviour suite per back-end, frame length, pacing, load,
 config validation, capture files and the ``hil can`` commands.
 
 udp_multicast tests use a fresh ff01:: group and a free port each (docs/environment.md);
@@ -24,23 +24,20 @@ import uuid
 import numpy as np
 import pytest
 
+from drivers.bustiming import LoadMeter, crc15, frame_bits
 from drivers.codec import FrameDecoder, FrameEncoder, load_database
-from hil import can_cli
-from hil.canbus import (
+from hil.cli import can as can_cli
+from hil.cli import main as hil_main
+from hil.transport.can.bus import open_bus, open_buses
+from hil.transport.can.capture import CaptureWriter, read_capture
+from hil.transport.can.config import (
     DEFAULT_CHANNEL,
     BusClosedError,
     BusConfig,
     BusConfigError,
     BusUnavailable,
-    CaptureWriter,
     Frame,
-    LoadMeter,
-    crc15,
-    frame_bits,
     free_port,
-    open_bus,
-    open_buses,
-    read_capture,
     socketcan_available,
     unique_udp_channel,
 )
@@ -542,7 +539,8 @@ def test_capture_survives_a_killed_process(tmp_path):
     path = tmp_path / "killed.log"
     script = (
         "import os, signal, sys\n"
-        "from hil.canbus import CaptureWriter, Frame\n"
+        "from hil.transport.can.capture import CaptureWriter\n"
+        "from hil.transport.can.config import Frame\n"
         "w = CaptureWriter(sys.argv[1], time_offset=0.0)\n"
         "for k in range(50):\n"
         "    w.write(Frame(k * 0.01, 0x100 + k % 5, bytes([k]) * 8, False, k % 2 == 0))\n"
@@ -616,7 +614,7 @@ def test_cli_decode_capture(tmp_path, capsys):
             w.write(Frame(k * 0.01, i, d))
         w.write(Frame(0.2, bad_id, bad_data))
         w.write(Frame(0.3, 0x7AB, b"\x00"))
-    assert can_cli.main(["can", "decode", str(path)]) == 0
+    assert hil_main(["can", "decode", str(path)]) == 0
     out = capsys.readouterr().out
     assert "ESC_Command RPM_Setpoint=-200 rev/min Enable=1" in out
     assert re.search(r"FIN1_Command Angle=-0\.049\d* rad Enable=1", out)
@@ -625,7 +623,7 @@ def test_cli_decode_capture(tmp_path, capsys):
     assert "13 frames: unknown_id 1, bad_dlc 0, bad_checksum 1, bad_counter 0, " \
            "counter_gap 0, accepted 11" in out
     assert re.search(r"100\s+ESC_Command\s+2\s+1\s+bad_checksum 1", out)
-    assert can_cli.main(["decode", "--summary", str(path)]) == 0
+    assert hil_main(["can", "decode", "--summary", str(path)]) == 0
     assert "ESC_Command RPM_Setpoint" not in capsys.readouterr().out
 
 
@@ -633,16 +631,16 @@ def test_cli_send_and_dump_between_processes(request, capsys):
     cfg = _udp_cfg(request)
     bus = ["--bus", f"channel={cfg.channel}", "--bus", f"port={cfg.port}"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.can_cli", "can", "dump", *bus, "--count", "3",
+        [sys.executable, "-m", "hil", "can", "dump", *bus, "--count", "3",
          "--duration", "20"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     request.addfinalizer(lambda: proc.poll() is None and proc.kill())
     ready, _, _ = select.select([proc.stderr], [], [], 20.0)
     assert ready and "listening on udp_multicast" in proc.stderr.readline()
-    assert can_cli.main(["can", "send", "ESC_Command", "RPM_Setpoint=1000", "Enable=1",
+    assert hil_main(["can", "send", "ESC_Command", "RPM_Setpoint=1000", "Enable=1",
                          *bus]) == 0
-    assert can_cli.main(["can", "send", "FIN1_Command", "Angle=0.1", "Enable=true",
+    assert hil_main(["can", "send", "FIN1_Command", "Angle=0.1", "Enable=true",
                          "--counter", "3", *bus]) == 0
-    assert can_cli.main(["can", "send", "300#0100000000000000", *bus]) == 0
+    assert hil_main(["can", "send", "300#0100000000000000", *bus]) == 0
     assert "300  [8]  01 00 00 00 00 00 00 00  sent" in capsys.readouterr().out
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -663,7 +661,7 @@ def test_cli_replay_keeps_timing(tmp_path, capsys):
     cfg = _virtual_cfg()
     with open_bus(cfg) as rx:
         t0 = time.monotonic()
-        assert can_cli.main(["can", "replay", str(path), "--speed", "2", "--bus",
+        assert hil_main(["can", "replay", str(path), "--speed", "2", "--bus",
                              "interface=virtual", "--bus", f"channel={cfg.channel}"]) == 0
         elapsed = time.monotonic() - t0
         got = _recv_n(rx, 5, timeout=2.0)  # the virtual bus queues them meanwhile
@@ -685,7 +683,7 @@ def test_cli_replay_keeps_timing(tmp_path, capsys):
     (["replay", "/nonexistent/cap.log", "--speed", "-1"], "--speed"),
 ])
 def test_cli_user_errors_are_one_line(argv, msg, capsys):
-    assert can_cli.main(["can", *argv]) == 2
+    assert hil_main(["can", *argv]) == 2
     err = capsys.readouterr().err
     assert len(_lines(err)) == 1 and err.startswith("error: ") and msg in err
 

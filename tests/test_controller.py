@@ -4,8 +4,14 @@ import pytest
 
 from controller.gains import UnstableGains
 from controller.reference import FigureEight
-from controller.tde import (Command, ControllerConfigError, ControllerParams, Status,
-                            initial_memory, step)
+from controller.tde import (
+    Command,
+    ControllerConfigError,
+    ControllerParams,
+    Status,
+    initial_memory,
+    step,
+)
 from drivers.limits import Limit
 from plant.sensors import Measurement
 

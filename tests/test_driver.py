@@ -29,6 +29,7 @@ from drivers.codec import (
     DriverState,
     FrameDecoder,
     FrameEncoder,
+    hardware_ceilings,
     mix_fins,
     unmix_fins,
 )
@@ -38,7 +39,6 @@ from drivers.driver import (
     ActuatorDriver,
     DriverConfig,
     DriverConfigError,
-    hardware_ceilings,
 )
 from drivers.jitter import JitterConfig
 from drivers.limits import SIGN_POLICIES, FinLimits, Limit, ThrusterLimits

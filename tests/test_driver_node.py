@@ -12,12 +12,13 @@ import msgpack
 import pytest
 
 from drivers.codec import load_database
-from hil.canbus import BusConfig, open_bus
-from hil.messages import encode
-from hil.node import Node
-from hil.rundir import write_scenario
-from hil.scenario import load_scenario
+from hil.results.rundir import write_scenario
+from hil.scenario.loader import load_scenario
 from hil.testing import isolated_rig
+from hil.transport.can.bus import open_bus
+from hil.transport.can.config import BusConfig
+from hil.transport.messages import encode
+from hil.transport.participant import Node
 
 pytestmark = pytest.mark.slow
 

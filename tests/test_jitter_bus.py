@@ -2,7 +2,7 @@
 
 A sender loop (this process, wall clock ``time.monotonic``) submits frames every ~1 ms to
 :class:`drivers.jitter.JitterSchedule` s, releases due frames with ``pop_due(now)`` (it sleeps
-to the next submit or release, the last 200 µs busy: ``hil.canbus.sleep_until``) and sends
+to the next submit or release, the last 200 µs busy: ``hil.runtime.sleep_until``) and sends
 them on a ``udp_multicast`` bus (interface-local ff01:: group, hop limit 0, paced at
 1 Mbit/s). Each frame carries its stream and sequence number, which map back to its submit
 time. A receiver in a spawned process stamps arrivals with ``time.monotonic``
@@ -50,7 +50,9 @@ import pytest
 from scipy import stats
 
 from drivers.jitter import JitterConfig, JitterSchedule
-from hil.canbus import BusConfig, free_port, open_bus, sleep_until, unique_udp_channel
+from hil.runtime import sleep_until
+from hil.transport.can.bus import open_bus
+from hil.transport.can.config import BusConfig, free_port, unique_udp_channel
 
 N = 2000  # frames per stream
 PERIOD = 1e-3  # s between two submits of one stream

@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hil.messages import MESSAGES, MessageError, TopicDecoder, decode, encode
-from hil.topics import TOPICS, key, stale_after
+from hil.transport.messages import MESSAGES, MessageError, TopicDecoder, decode, encode
+from hil.transport.topics import TOPICS, key, stale_after
 
 
 def sample_values(name):

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.canbus import free_port, unique_udp_channel
-from hil.topics import NODES
+from hil.transport.can.config import free_port, unique_udp_channel
+from hil.transport.topics import NODES
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -241,7 +241,8 @@ def test_plant_and_vehicle_in_two_namespaces(netns, tmp_path):
 # counts frames on the bus in its namespace for argv[3] seconds; prints {"frames": n}
 _CAN_PROBE = """
 import json, sys, time
-from hil.canbus import BusConfig, open_bus
+from hil.transport.can.bus import open_bus
+from hil.transport.can.config import BusConfig
 bus = open_bus(BusConfig.from_dict({"channel": sys.argv[1], "port": int(sys.argv[2]),
                                     "pace": False}))
 n, end = 0, time.monotonic() + float(sys.argv[3])

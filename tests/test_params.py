@@ -13,10 +13,18 @@ from pathlib import Path
 import msgpack
 import pytest
 
-from hil import params
-from hil.params import (DECLARATIONS, controller_table, devices_table, driver_table,
-                        flatten, markdown_table, plant_table, scenario_changes, to_scenario)
-from hil.scenario import ScenarioError, load_scenario
+from hil.params.declarations import (
+    DECLARATIONS,
+    controller_table,
+    devices_table,
+    driver_table,
+    flatten,
+    markdown_table,
+    plant_table,
+    scenario_changes,
+    to_scenario,
+)
+from hil.scenario.loader import ScenarioError, load_scenario
 from hil.testing import as_sets, isolated_rig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -28,8 +36,7 @@ def scn():
 
 
 def _tables(scn):
-    from hil.node_devices import device_config
-    from hil.node_driver import driver_config
+    from hil.scenario.actuation import device_config, driver_config
 
     return {"controller": controller_table(scn.controller), "plant": plant_table(scn),
             "driver": driver_table(*driver_config(scn)),
@@ -196,7 +203,7 @@ def _node_proc(tmp_path, node="controller", duration=60.0):
 
 
 def _client(rig, **kw):
-    from hil.param_service import ParamClient
+    from hil.params.client import ParamClient
 
     scn = load_scenario("figure8", {"rig": rig})
     return ParamClient(scn.rig, **kw)
@@ -296,7 +303,7 @@ def test_compare_and_set_over_zenoh(controller_node):
 def test_malformed_sets_are_refused_and_the_node_keeps_serving(controller_node, payload, match):
     import zenoh
 
-    from hil.topics import param_key
+    from hil.transport.topics import param_key
 
     with _client(controller_node) as c:
         before = c.get("controller")["controller"]
@@ -372,7 +379,7 @@ def test_cli_watch_streams_events(controller_node):
 
 
 def _commands(run_dir):
-    from hil.record import read_mcap
+    from hil.rig.recorder import read_mcap
 
     cmds, events = {}, []
     for topic, _, m in read_mcap(run_dir / "run.mcap"):
@@ -388,8 +395,8 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     """A live `hil param set` acts from the step it reports, and the command stream from that
     step on equals a run with the change scheduled at that step. An unstable set before it is
     refused, leaves the gains, and is in the MCAP and the summary."""
-    from hil.launch import launch
-    from hil.param_service import ParamClient
+    from hil.params.client import ParamClient
+    from hil.rig.supervisor import launch
 
     DURATION = 100.0
 
@@ -417,7 +424,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     live, events = _commands(tmp_path / "live")
     assert [e["outcome"] for e in events if e["node"] == "controller"] == ["refused", "accepted"]
     assert [c["outcome"] for c in res.summary["param_changes"]] == ["refused", "accepted"]
-    from hil.report import _changes, write_report
+    from hil.results.report import _changes, write_report
 
     assert _changes(tmp_path / "live") == [(good["t"], "controller: K_y=0.3, K_psi=1.2")]
     assert len(write_report(tmp_path / "live")) == 5  # the change is marked on the time plots
@@ -447,8 +454,9 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
 def test_secure_profile_only_the_tuner_sets(tmp_path):
     """No credentials: refused connection; read-only user: connected, telemetry flows, every
     parameter query denied; the tuning user sets. The CLI says which of these happened."""
-    from hil.param_service import ParamClient, ParamServiceError
-    from hil.secure import client_overrides, init_profile, node_overrides
+    from hil.params.client import ParamClient
+    from hil.params.service import ParamServiceError
+    from hil.transport.secure import client_overrides, init_profile, node_overrides
 
     sec = tmp_path / "secrets"
     init_profile(sec)
@@ -510,7 +518,7 @@ def test_secure_profile_only_the_tuner_sets(tmp_path):
 
 
 def test_sim_applies_scheduled_sensor_and_device_changes_from_their_step():
-    from hil.sim import run
+    from hil.sim.runner import run
 
     base = {"run": {"duration": 20.0, "command_path": "driver"}}
     plain = run(load_scenario("figure8", base)).columns
@@ -525,9 +533,9 @@ def test_sim_applies_scheduled_sensor_and_device_changes_from_their_step():
 
 
 def test_sim_summary_lists_scheduled_changes_and_the_report_marks_them(tmp_path):
-    from hil.report import _changes, write_report
-    from hil.rundir import write_run
-    from hil.sim import run
+    from hil.results.report import _changes, write_report
+    from hil.results.rundir import write_run
+    from hil.sim.runner import run
 
     scn = load_scenario("figure8", {"run": {"duration": 30.0}, "schedule": [
         {"t": 10.05, "set": {"controller.gains.K_y": 0.3}},

@@ -509,8 +509,8 @@ def test_rig_lockstep_with_dronecan_devices_and_a_vesc_thruster_matches_dbc(tmp_
     back (no lockstep status timeout) and feedback was decoded by the profile's codec."""
     import json
 
-    from hil.launch import launch
-    from hil.scenario import load_scenario
+    from hil.rig.supervisor import launch
+    from hil.scenario.loader import load_scenario
     from hil.testing import isolated_rig
 
     totals = {}

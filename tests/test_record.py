@@ -1,6 +1,6 @@
 import shutil
 
-from hil.record import McapRecorder, read_mcap
+from hil.rig.recorder import McapRecorder, read_mcap
 
 
 def test_mcap_readable_after_a_crash(tmp_path):

@@ -9,10 +9,10 @@ import time
 
 import pytest
 
-from hil.launch import launch
-from hil.record import read_mcap
-from hil.scenario import load_scenario
-from hil.sim import run
+from hil.rig.recorder import read_mcap
+from hil.rig.supervisor import launch
+from hil.scenario.loader import load_scenario
+from hil.sim.runner import run
 from hil.testing import isolated_rig
 
 pytestmark = pytest.mark.slow
@@ -165,8 +165,8 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
 
     import msgpack
 
-    from hil.messages import MESSAGES, encode
-    from hil.node import Node
+    from hil.transport.messages import MESSAGES, encode
+    from hil.transport.participant import Node
 
     scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
     run_dir = tmp_path / "run"

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from hil.cli import main
-from hil.rundir import read_summary, read_timeseries
-from hil.scenario import ScenarioError, load_scenario
-from hil.sim import run
+from hil.results.rundir import read_summary, read_timeseries
+from hil.scenario.loader import ScenarioError, load_scenario
+from hil.sim.runner import run
 
 pytestmark = pytest.mark.slow
 

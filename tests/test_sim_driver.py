@@ -6,10 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from hil.node_devices import device_config
-from hil.node_driver import driver_config
-from hil.scenario import ScenarioError, load_scenario
-from hil.sim import DRIVER_COLUMNS, run
+from hil.scenario.actuation import device_config, driver_config
+from hil.scenario.loader import ScenarioError, load_scenario
+from hil.sim.runner import DRIVER_COLUMNS, run
 from plant.actuators import lag_rate
 
 pytestmark = pytest.mark.slow

@@ -16,12 +16,13 @@ from types import SimpleNamespace
 
 import pytest
 
-from hil.canbus import free_port, unique_udp_channel
 from hil.cli import main as cli_main
-from hil.messages import encode
-from hil.node import RigConfig
-from hil.status import Monitor, collect, connect_only, render_text
-from hil.topics import NODES, TOPICS
+from hil.rig.monitor import Monitor, collect, render_text
+from hil.scenario.rig import RigConfig
+from hil.transport.can.config import free_port, unique_udp_channel
+from hil.transport.messages import encode
+from hil.transport.session import connect_only
+from hil.transport.topics import NODES, TOPICS
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -90,7 +91,7 @@ def rig_run(tmp_path_factory):
 def _wait_all_live(scenario: Path, timeout: float = 20.0) -> dict:
     """The rig's nodes start within a few seconds: poll with short windows until all four
     liveliness tokens are up and the plant is stepping (bounded)."""
-    from hil.scenario import load_scenario
+    from hil.scenario.loader import load_scenario
 
     rig = load_scenario(scenario).rig
     end = time.monotonic() + timeout
@@ -136,7 +137,7 @@ def test_status_json_sees_the_running_rig(rig_run):
 
 
 def test_status_text_and_function(rig_run):
-    from hil.scenario import load_scenario
+    from hil.scenario.loader import load_scenario
 
     _wait_all_live(rig_run.scenario)
     rig = load_scenario(rig_run.scenario).rig

@@ -14,10 +14,17 @@ import pyarrow.parquet as pq
 import pytest
 
 from hil.cli import main
-from hil.scenario import ScenarioError, load_scenario, parse_overrides
-from hil.sim import run
-from hil.sweep import (RUN_COLUMNS, STAT_METRICS, SweepSpec, execute, parse_grid,
-                       point_summary, run_task)
+from hil.scenario.loader import ScenarioError, load_scenario, parse_overrides
+from hil.sim.runner import run
+from hil.sim.sweep import (
+    RUN_COLUMNS,
+    STAT_METRICS,
+    SweepSpec,
+    execute,
+    parse_grid,
+    point_summary,
+    run_task,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -72,7 +79,7 @@ def test_rows_match_single_hil_sim_runs_exactly(jitter_sweep):
 
 
 def _task_of(row):
-    from hil.sweep import RunTask
+    from hil.sim.sweep import RunTask
 
     return RunTask(row["index"], row["point"], (), row["seed"],
                    tuple(json.loads(row["overrides"])))

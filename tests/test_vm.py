@@ -30,7 +30,8 @@ from pathlib import Path
 
 import pytest
 
-from hil import vm, vm_pytest
+from hil.vm import guest as vm
+from hil.vm import pytest_plugin as vm_pytest
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -325,10 +326,10 @@ def test_exit_code_and_output_come_from_the_results_folder(tmp_path, monkeypatch
 
 _PLUGIN_CONFTEST = """
 import os
-pytest_plugins = ("hil.vm_pytest",)
+pytest_plugins = ("hil.vm.pytest_plugin",)
 if os.environ.get("HIL_VM_GUEST"):  # the fake guest below is this host: pretend vcan0 is up
-    import hil.vm_pytest
-    hil.vm_pytest.socketcan_available = lambda channel="vcan0": (True, "pretend")
+    import hil.vm.pytest_plugin
+    hil.vm.pytest_plugin.socketcan_available = lambda channel="vcan0": (True, "pretend")
 """
 _PLUGIN_TESTS = """
 import pytest
@@ -454,7 +455,7 @@ def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
     """Mutants of the socketcan shell: the behaviour suite of tests/test_canbus.py must fail."""
     from test_canbus import TestBackend
 
-    from hil import canbus
+    from hil.transport.can import bus as canbus
 
     buses = []
     if mutant == "wrong_frame_id":
@@ -485,9 +486,9 @@ def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
 
 def _node_process(name: str, scenario: str, run_dir: str) -> None:
     """A forked child: the rig node ``name`` exactly as ``hil node NAME SCENARIO --run-dir``."""
-    from hil.node_devices import run_devices
-    from hil.node_driver import run_driver
-    from hil.scenario import load_scenario
+    from hil.rig.devices import run_devices
+    from hil.rig.driver import run_driver
+    from hil.scenario.loader import load_scenario
 
     run = run_driver if name == "driver" else run_devices
     code = run(load_scenario(scenario), Path(run_dir))
@@ -521,12 +522,14 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     are limited, a NaN command is rejected, silence trips the watchdog to neutral, every frame
     passes checksum and counter checks, and the driver's capture reads back."""
     from drivers.codec import FrameDecoder, load_database
-    from hil.canbus import BusConfig, open_bus, read_capture
-    from hil.node import Node
-    from hil.rundir import write_scenario
-    from hil.scenario import load_scenario
-    from hil.sim import initial_state
+    from hil.results.rundir import write_scenario
+    from hil.scenario.initial import initial_state
+    from hil.scenario.loader import load_scenario
     from hil.testing import free_tcp_base
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.capture import read_capture
+    from hil.transport.can.config import BusConfig
+    from hil.transport.participant import Node
 
     rig = {"zenoh_port": free_tcp_base(4), "clock": "wall", "jitter": {"drop_prob": 0.0},
            "can": {"interface": "socketcan", "channel": "vcan0"}}

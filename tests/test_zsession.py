@@ -2,8 +2,9 @@ import json
 
 import pytest
 
-from hil.cli import _parser, _rig_overrides
-from hil.zsession import ZenohConfigError, make_config, parse_zenoh_overrides
+from hil.cli import _parser
+from hil.cli.common import _rig_overrides
+from hil.transport.session import ZenohConfigError, make_config, parse_zenoh_overrides
 
 
 def get(cfg, key):
@@ -34,8 +35,9 @@ def test_rig_processes_open_without_waiting_clients_wait():
     scenario's zenoh overrides still win."""
     import time
 
-    from hil.node import Node, RigConfig
+    from hil.scenario.rig import RigConfig
     from hil.testing import free_tcp_base
+    from hil.transport.participant import Node
 
     rig = RigConfig(zenoh_port=free_tcp_base(4))
     t0 = time.monotonic()

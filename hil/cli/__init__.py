@@ -1,0 +1,223 @@
+"""The ``hil`` command: one entry point, a small function per subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Sequence
+
+from hil.cli.common import _add_zenoh_arguments, _rig_overrides, _with_params_file, dispatch
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from hil.results.metrics import table1_row
+    from hil.results.rundir import make_run_dir, write_run
+    from hil.scenario.loader import load_scenario, parse_overrides
+    from hil.sim.runner import run
+
+    scn = load_scenario(args.scenario, _with_params_file(args, parse_overrides(args.set or [])))
+    res = run(scn)
+    run_dir = make_run_dir(scn.output, scn.name, args.out)
+    write_run(run_dir, scn.raw, res.summary, res.columns)
+    plots: list[str] = []
+    if not args.no_plots:
+        from hil.results.report import write_report
+        plots = [str(p) for p in write_report(run_dir)]
+    if args.json:
+        print(json.dumps({"run_dir": str(run_dir), **res.summary}, indent=2, default=str))
+    else:
+        s = res.summary
+        m = s["table1_rms_m"]
+        t = s["timing"]
+        print(f"scenario {scn.name} (seed {scn.seed}, {s['duration_s']:.1f} s, "
+              f"attitude {scn.controller.attitude}){'  DIVERGED: ' + s['diverged_reason'] if s['diverged'] else ''}")
+        print(table1_row(m))
+        print(f"rudder chatter {s['chatter_rms_step']['rudder_deg']:.3f} deg/step, saturation "
+              f"thruster {s['saturation_share']['thruster']['magnitude']:.1%} stern "
+              f"{s['saturation_share']['stern']['magnitude']:.1%} rudder "
+              f"{s['saturation_share']['rudder']['magnitude']:.1%}")
+        print(f"simulated in {t['wall_time_s']:.3f} s ({t['real_time_factor']:.0f}x real time)")
+        print(f"run directory: {run_dir}")
+        if plots:
+            print(f"plots: {run_dir}/*.png ({len(plots)} files)")
+    return 1 if res.summary["diverged"] else 0
+
+
+def _cmd_gains(args: argparse.Namespace) -> int:
+    from controller.gains import Gains, polynomials
+
+    base = Gains.from_poles(*args.poles) if args.poles else Gains()
+    over = {k: v for k, v in vars(args).items() if k.startswith(("K_", "alpha_")) and v is not None}
+    g = Gains(**{**base.as_dict(), **over})
+    ok = True
+    rows = []
+    for p in polynomials(g):
+        ok &= p.hurwitz
+        rows.append({"axis": p.axis, "polynomial": p.text(), "poles": p.poles_text(),
+                     "hurwitz": p.hurwitz})
+    if args.json:
+        print(json.dumps({"gains": g.as_dict(), "polynomials": rows, "hurwitz": ok}, indent=2))
+    else:
+        print("gains: " + ", ".join(f"{k}={v:g}" for k, v in g.as_dict().items()))
+        for r in rows:
+            print(f"p_c{r['axis']}: {r['polynomial']:<40} poles {r['poles']:<32} "
+                  f"{'Hurwitz' if r['hurwitz'] else 'NOT HURWITZ'}")
+    return 0 if ok else 1
+
+
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from hil.scenario.loader import builtin_scenarios, resolve_path
+
+    for name in builtin_scenarios():
+        first = resolve_path(name).read_text().splitlines()[0].lstrip("# ").strip()
+        print(f"{name:<22} {first}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from hil.results.report import write_report
+
+    for p in write_report(args.run_dir):
+        print(p)
+    return 0
+
+
+def _cmd_node(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from hil.scenario.loader import load_scenario
+
+    scn = load_scenario(args.scenario, _rig_overrides(args))
+    run_dir = Path(args.run_dir) if args.run_dir else None
+    if run_dir:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    if args.node == "plant":
+        from hil.rig.plant import run_plant
+        return run_plant(scn, run_dir, args.duration, wait_recorder=args.wait_recorder)
+    if args.node == "controller":
+        from hil.rig.controller import run_controller
+        return run_controller(scn, run_dir, args.duration)
+    if args.node == "driver":
+        from hil.rig.driver import run_driver
+        return run_driver(scn, run_dir, args.duration)
+    from hil.rig.devices import run_devices
+    return run_devices(scn, run_dir, args.duration)
+
+
+def _cmd_launch(args: argparse.Namespace) -> int:
+    from hil.results.metrics import table1_row
+    from hil.results.rundir import make_run_dir
+    from hil.rig.supervisor import launch
+    from hil.scenario.loader import load_scenario
+
+    over = _rig_overrides(args)
+    if args.clock:
+        over.setdefault("rig", {})["clock"] = args.clock
+    if args.time_scale:
+        over.setdefault("rig", {})["time_scale"] = args.time_scale
+    if args.duration:
+        over.setdefault("run", {})["duration"] = args.duration
+    scn = load_scenario(args.scenario, over)
+    run_dir = make_run_dir(scn.output, f"{scn.name}-rig", args.out)
+    res = launch(scn, run_dir, progress=not args.quiet)
+    s = res.summary
+    if not args.no_plots and (run_dir / "timeseries.parquet").exists():
+        from hil.results.report import write_report
+        write_report(run_dir)
+    if args.json:
+        print(json.dumps({"run_dir": str(run_dir), **s}, indent=2, default=str))
+    else:
+        print(f"scenario {scn.name} (seed {scn.seed}, clock {scn.rig.clock}, "
+              f"{s.get('duration_s', 0.0):.1f} s simulated)")
+        if "table1_rms_m" in s:
+            print(table1_row(s["table1_rms_m"]))
+        t = s["timing"]
+        if t.get("real_time_factor"):
+            print(f"ran in {t['wall_time_s']:.1f} s ({t['real_time_factor']:.1f}x real time)")
+        for name, r in res.nodes.items():
+            if r.failed:
+                print(f"node {name} (pid {r.pid}) FAILED: {r.failed} at {r.t_failed:.2f} s")
+        print(f"run directory: {run_dir}")
+    if s.get("interrupted"):
+        return 130
+    return 0 if res.ok else 1
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hil", description="AUV hardware-in-the-loop rig")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    p = sub.add_parser("sim", help="run a scenario in one process (deterministic)")
+    p.add_argument("scenario", nargs="?", default="figure8",
+                   help="scenario TOML file or built-in name (default: figure8)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario value, e.g. controller.beta_r=0.9 (repeatable)")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
+    p.add_argument("--out", help="run directory (default: <run.output>/<name>-<time>)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.set_defaults(func=_cmd_sim)
+
+    p = sub.add_parser("gains", help="poles of the three closed-loop polynomials")
+    p.add_argument("--poles", nargs=3, type=float, metavar=("PX", "PY", "PZ"),
+                   help="design K's as (s+px)^2, (s+py)^3, (s+pz)^3 (the paper: 1 0.6 0.5)")
+    for k in ("K_x", "K_u", "K_y", "K_psi", "K_r", "K_z", "K_theta", "K_q",
+              "alpha_u", "alpha_psi", "alpha_theta", "alpha_r"):
+        p.add_argument(f"--{k}", type=float, dest=k)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_gains)
+
+    p = sub.add_parser("scenarios", help="list the built-in scenarios")
+    p.set_defaults(func=_cmd_scenarios)
+
+    p = sub.add_parser("node", help="run one rig process (replace any other with hardware)")
+    p.add_argument("node", choices=("plant", "controller", "driver", "devices"))
+    p.add_argument("scenario", nargs="?", default="figure8")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
+    p.add_argument("--run-dir", help="directory for this node's logs, capture and counters")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    _add_zenoh_arguments(p)
+    p.add_argument("--wait-recorder", action="store_true",
+                   help="plant: start only once a recorder (hil launch) subscribes")
+    p.set_defaults(func=_cmd_node)
+
+    p = sub.add_parser("launch", help="run the four-process rig over Zenoh and CAN")
+    p.add_argument("scenario", nargs="?", default="figure8")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE")
+    p.add_argument("--params", metavar="FILE",
+                   help="merge a parameter file (hil param dump) into the scenario, under --set")
+    p.add_argument("--clock", choices=("lockstep", "wall"))
+    p.add_argument("--time-scale", type=float, help="wall clock: simulated s per real s")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the scenario)")
+    p.add_argument("--out", help="run directory")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    _add_zenoh_arguments(p)
+    p.set_defaults(func=_cmd_launch)
+
+    from hil.cli.status import add_parser as add_status_parser
+    add_status_parser(sub)
+    from hil.cli.can import add_parser as add_can_parser
+    add_can_parser(sub)
+    from hil.cli.param import add_parser as add_param_parser
+    add_param_parser(sub)
+    from hil.cli.secure import add_parser as add_secure_parser
+    add_secure_parser(sub)
+    from hil.cli.vm import add_parser as add_vm_parser
+    add_vm_parser(sub)
+    from hil.cli.sweep import add_parser as add_sweep_parser
+    add_sweep_parser(sub)
+
+    p = sub.add_parser("report", help="write PNG plots of a run directory")
+    p.add_argument("run_dir")
+    p.set_defaults(func=_cmd_report)
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return dispatch(_parser().parse_args(argv))

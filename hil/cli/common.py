@@ -1,0 +1,60 @@
+"""What every ``hil`` subcommand shares: the user error, the dispatcher, the scenario and Zenoh options."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable
+
+
+class UserError(Exception):
+    """Ends the command with one ``error: ...`` line and exit status 2."""
+
+
+def _with_params_file(args: argparse.Namespace, over: dict) -> dict:
+    """``--params FILE`` (a ``hil param dump``, or any scenario fragment) under ``--set``."""
+    path = getattr(args, "params", None)
+    if not path:
+        return over
+    from hil.scenario.loader import _merge_free, read_toml
+
+    return _merge_free(read_toml(path, "--params"), over)
+
+
+def _rig_overrides(args: argparse.Namespace) -> dict:
+    """--params and --set plus the Zenoh flags: --zenoh KEY=VALUE (JSON values) and
+    --zenoh-config FILE."""
+    from hil.scenario.loader import parse_overrides
+    from hil.transport.session import parse_zenoh_overrides
+
+    over = _with_params_file(args, parse_overrides(args.set or []))
+    rig = over.setdefault("rig", {})
+    if getattr(args, "zenoh", None):
+        rig.setdefault("zenoh", {}).update(parse_zenoh_overrides(args.zenoh))
+    if getattr(args, "zenoh_config", None):
+        rig["zenoh_config"] = args.zenoh_config
+    if not rig:
+        over.pop("rig")
+    return over
+
+
+def _add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh", action="append", metavar="KEY=VALUE",
+                   help="Zenoh config override, e.g. 'connect/endpoints=[\"tcp/10.0.0.2:7450\"]'")
+    p.add_argument("--zenoh-config", metavar="FILE", help="a JSON5 Zenoh config file")
+
+
+def dispatch(args: argparse.Namespace) -> int:
+    """Run a parsed subcommand: user errors end as one ``error: ...`` line (exit 2), the
+    traceback only with ``--debug``; Ctrl-C exits 130."""
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return int(func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except (UserError, ValueError, FileNotFoundError) as e:
+        if args.debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 2

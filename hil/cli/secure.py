@@ -1,0 +1,35 @@
+"""``hil secure init``: write a secure profile's secrets."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hil.transport.secure import RIG_USER, init_profile
+
+
+def add_parser(subparsers: Any) -> Any:
+    p = subparsers.add_parser(
+        "secure", help="make a secure profile: only the tuning user may set parameters",
+        description="Write a secure profile's secrets (Zenoh user/password dictionary and one "
+                    "credentials file per user, mode 0600) into DIR — keep it outside the "
+                    "repository. Run the rig with --set rig.secure=DIR; tune with hil param "
+                    "--credentials DIR/tuner.credentials (or HIL_ZENOH_USER/HIL_ZENOH_PASSWORD).")
+    p.add_argument("action", choices=("init",))
+    p.add_argument("directory")
+    p.add_argument("--tuner", default="tuner", help="the tuning user (default: tuner)")
+    p.add_argument("--viewer", action="append", help="a read-only user (default: viewer)")
+    p.add_argument("--force", action="store_true", help="replace existing passwords")
+
+    def run(args: Any) -> int:
+        prof = init_profile(args.directory, args.tuner, tuple(args.viewer or ("viewer",)),
+                            args.force)
+        d = Path(args.directory)
+        print(f"wrote {d}/users.txt and {', '.join(f'{u}.credentials' for u in [RIG_USER, prof['tuner'], *prof['read_only']])}")
+        print(f"run the rig with: hil launch SCENARIO --set rig.secure={d}")
+        print(f"tune with:        hil param set --set rig.secure={d} --credentials "
+              f"{d}/{prof['tuner']}.credentials controller K_y=0.3")
+        return 0
+
+    p.set_defaults(func=run)
+    return p

@@ -1,0 +1,142 @@
+"""One MCAP recording of a rig run: every Zenoh topic decoded to JSON (with a JSON schema per
+message type, so Foxglove and the mcap tools read it) and the CAN frames. Written in small
+chunks and flushed as it goes, so a run that crashes is readable up to the crash
+(``read_mcap`` falls back to streaming the records of a file without a footer).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Any, Iterator
+
+from hil.transport.messages import MESSAGES, json_safe
+
+__all__ = ["McapRecorder", "read_mcap"]
+
+CHUNK = 32 * 1024  # bytes: a crash loses at most the chunk being written
+
+
+_CAN_SCHEMA = {"title": "hil.can_frame", "type": "object", "properties": {
+    "id": {"type": "integer"}, "extended": {"type": "boolean"},
+    "dlc": {"type": "integer"}, "data": {"type": "string"},
+    "name": {"type": ["string", "null"]}, "signals": {"type": "object"}},
+    "required": ["id", "dlc", "data"]}
+
+
+def _json(msg: dict[str, Any]) -> bytes:
+    """JSON of a decoded message; NaN/inf (not JSON) become null — walked only when present."""
+    try:
+        return json.dumps(msg, allow_nan=False).encode()
+    except ValueError:
+        return json.dumps(json_safe(msg)).encode()
+
+
+class McapRecorder:
+    """Thread-safe: Zenoh callbacks and the CAN reader write concurrently."""
+
+    def __init__(self, path: str | Path):
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        self._f = open(self.path, "wb")
+        self._w = Writer(self._f, chunk_size=CHUNK, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="auv-hil")
+        self._lock = threading.Lock()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._closed = False
+        self.messages = 0
+        self._decoder = None
+
+    def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._w.register_schema(schema_name, "jsonschema",
+                                              json.dumps(schema).encode())
+                self._schemas[schema_name] = sid
+            ch = self._w.register_channel(topic, "json", sid)
+            self._channels[topic] = ch
+        return ch
+
+    def write(self, topic: str, message_type: str, msg: dict[str, Any], t_ns: int) -> None:
+        mt = MESSAGES[message_type]
+        data = _json(msg)
+        with self._lock:
+            if self._closed:
+                return
+            ch = self._channels.get(topic)
+            if ch is None:  # the schema is built once per channel, not per message
+                ch = self._channel(topic, f"hil.{mt.name}.v{mt.version}", mt.json_schema())
+            self._w.add_message(ch, t_ns, data, t_ns)
+            self.messages += 1
+
+    def write_can(self, arbitration_id: int, data: bytes, t_ns: int,
+                  is_extended_id: bool = False) -> None:
+        """One CAN frame, decoded by the rig's DBC when it is one of its (standard-id)
+        frames; other protocols' frames (DroneCAN, VESC: extended ids) are recorded raw."""
+        if self._decoder is None:
+            from drivers.codec import FrameDecoder
+
+            self._decoder = FrameDecoder()
+        name, signals = None, {}
+        try:
+            got = self._decoder.dbc_signals(arbitration_id, data, is_extended_id)
+            if got is not None:
+                name = got[0]
+                signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
+                           for k, v in got[1].items()}
+        except Exception:  # undecodable payload: record it raw
+            pass
+        rec = {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data),
+               "data": data.hex(), "name": name, "signals": signals}
+        with self._lock:
+            if self._closed:
+                return
+            ch = self._channel("/can", "hil.can_frame", _CAN_SCHEMA)
+            self._w.add_message(ch, t_ns, _json(rec), t_ns)
+            self.messages += 1
+
+    def flush(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._f.flush()
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._w.finish()
+            self._f.close()
+
+
+def read_mcap(path: str | Path) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """(topic, log_time ns, decoded JSON) of every message; works on a file cut by a crash."""
+    from mcap.reader import make_reader
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            out = [(ch.topic, m.log_time, json.loads(m.data))
+                   for _, ch, m in reader.iter_messages(log_time_order=False)]
+        yield from out
+        return
+    except Exception:
+        pass
+    channels: dict[int, str] = {}
+    with open(p, "rb") as f:
+        try:
+            for rec in StreamReader(f, skip_magic=False).records:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message):
+                    yield channels.get(rec.channel_id, "?"), rec.log_time, json.loads(rec.data)
+        except Exception:  # the truncated tail
+            return

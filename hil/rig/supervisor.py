@@ -1,0 +1,383 @@
+"""``hil launch``: start the four rig processes, record everything, supervise, summarize.
+
+The launcher is a fifth Zenoh participant (connect-only) and a listener on the CAN bus: it
+records every topic and frame into ``run.mcap``, shows a progress line, notices a node that
+dies (its liveliness token goes, or its process exits) or hangs (its main topic goes stale),
+stops everyone on Ctrl-C/SIGTERM or at the scenario's end, and writes ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hil.results.metrics import summarize
+from hil.results.rundir import final_diag_path, write_scenario, write_summary, write_timeseries
+from hil.rig.recorder import McapRecorder
+from hil.runtime import install_stop_handlers
+from hil.transport.messages import TopicDecoder
+from hil.transport.participant import Node
+from hil.transport.topics import TOPICS, alive_key, topic
+
+__all__ = ["launch", "LaunchResult", "NODE_ORDER"]
+
+NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
+# A node hangs when its output topic goes silent while its input still flows (a node whose
+# input stopped is waiting, not hung). The devices speak only CAN: their diag is the output.
+HANG_RULES = {  # node: (output, input or None)
+    "plant": ("plant/truth", None),
+    "controller": ("controller/command", "plant/nav"),
+    "driver": ("driver/feedback", "devices/diag"),
+    "devices": ("devices/diag", None),
+}
+
+
+@dataclass
+class NodeReport:
+    name: str
+    pid: int = 0
+    returncode: int | None = None
+    failed: str = ""  # "", "exited 1", "killed by signal 9", "liveliness lost", "hung"
+    t_failed: float | None = None  # s since launch
+    t_failed_unix: float | None = None  # time.time() when the failure was noticed
+
+
+@dataclass
+class LaunchResult:
+    run_dir: Path
+    summary: dict[str, Any]
+    nodes: dict[str, NodeReport] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return not any(n.failed for n in self.nodes.values()) and not self.summary.get("diverged")
+
+
+class _Collector:
+    """Decoded copies of the topics the summary needs, keyed by step."""
+
+    def __init__(self) -> None:
+        self.truth: dict[int, dict] = {}
+        self.nav: dict[int, dict] = {}
+        self.command: dict[int, dict] = {}
+        self.applied: dict[int, dict] = {}
+        self.diag: dict[str, dict] = {}
+        self.params: list[dict] = []  # parameter events, accepted and refused
+        self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
+        self.clock_stop = False
+        self.last_t = 0.0
+        self.last_err = (math.nan, math.nan, math.nan)
+
+
+HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
+FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
+
+
+def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
+           start_timeout: float = 30.0) -> LaunchResult:
+    rig = scn.rig
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in NODE_ORDER:  # a reused directory: only this run's final diags count
+        final_diag_path(run_dir, name).unlink(missing_ok=True)
+    scen_file = write_scenario(run_dir, scn.raw)
+    rec = McapRecorder(run_dir / "run.mcap")
+    col = _Collector()
+    dec = TopicDecoder()
+    by_key = {t.key(rig.vehicle): t for t in TOPICS}
+    reports = {n: NodeReport(n) for n in NODE_ORDER}
+    t_launch = time.monotonic()
+    lock = threading.Lock()
+    lively: dict[str, bool] = {}
+    procs: dict[str, subprocess.Popen] = {}
+
+    def on_sample(sample: Any) -> None:
+        key = str(sample.key_expr)
+        t = by_key.get(key)
+        now = time.monotonic()
+        if t is None:
+            return
+        label = f"{t.node}/{t.name}"
+        msg = dec(label, t.message, sample.payload.to_bytes())
+        if msg is None:
+            return
+        to_disk.put((key, t.message, msg, time.time_ns()))  # JSON + MCAP off this thread
+        with lock:
+            col.last_seen[label] = now
+            if t.message == "truth":
+                col.truth[msg["k"]] = msg
+                col.last_t = msg["t"]
+            elif t.message == "nav":
+                col.nav[msg["k"]] = msg
+            elif t.message == "command":
+                col.command[msg["k"]] = msg
+                col.last_err = (msg["ex"], msg["ey"], msg["ez"])
+            elif t.message == "applied":
+                col.applied[msg["k"]] = msg
+            elif t.message == "diag":
+                col.diag[msg["node"]] = msg
+            elif t.message == "param_event":
+                col.params.append(msg)
+            elif t.message == "clock" and msg["stop"]:
+                col.clock_stop = True
+
+    import queue
+
+    to_disk: queue.SimpleQueue = queue.SimpleQueue()
+
+    def write_disk() -> None:
+        """Encode and write the recording on its own thread: the Zenoh callback only decodes
+        (for supervision) and queues, so publishers are never held up by the recorder."""
+        while True:
+            item = to_disk.get()
+            if item is None:
+                return
+            rec.write(*item)
+
+    writer = threading.Thread(target=write_disk, name="mcap-writer", daemon=True)
+    writer.start()
+
+    def on_alive(sample: Any) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        put = str(sample.kind).endswith("PUT")
+        with lock:
+            was = lively.get(name)
+            lively[name] = put
+            r = reports.get(name)
+            ending = finished.is_set() or col.clock_stop
+            if r is not None and was and not put and not r.failed and not ending:
+                _fail(r, "liveliness lost", t_launch)
+
+    finished = threading.Event()
+
+    def _limit(label: str) -> float:
+        if hang_timeout is not None:
+            return hang_timeout
+        return max(1.0, HANG_PERIODS / topic(*label.split("/")).rate_hz)
+
+    interrupted = False
+    with Node("launcher", rig, listen=False) as node:
+        install_stop_handlers(node.stop)
+        subs = [node.session.declare_subscriber(f"hil/{rig.vehicle}/**", on_sample),
+                node.session.liveliness().declare_subscriber(alive_key(rig.vehicle, "*"),
+                                                             on_alive, history=True)]
+        can_stop = threading.Event()
+        can_thread = threading.Thread(target=_record_can, args=(rig, rec, can_stop),
+                                      daemon=True)
+        can_thread.start()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        try:
+            for name in NODE_ORDER:
+                log = open(run_dir / f"{name}.log", "wb")
+                procs[name] = subprocess.Popen(
+                    [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
+                     "--run-dir", str(run_dir)] + (["--wait-recorder"] if name == "plant" else []),
+                    stdout=log, stderr=subprocess.STDOUT, env=env,
+                    start_new_session=True)
+                log.close()
+                reports[name].pid = procs[name].pid
+            (run_dir / "pids.json").write_text(json.dumps({n: p.pid for n, p in procs.items()}))
+            last_line = 0.0
+            t_first_failure = None
+            started = False
+            while not node.stop.is_set():
+                now = time.monotonic()
+                for name, p in procs.items():
+                    rc = p.poll()
+                    r = reports[name]
+                    if rc is not None and r.returncode is None:
+                        r.returncode = rc
+                        if not (name == "plant" and rc == 0) and not finished.is_set() \
+                                and not r.failed:
+                            _fail(r, f"killed by signal {-rc}" if rc < 0 else f"exited {rc}",
+                                  t_launch)
+                with lock:
+                    seen = dict(col.last_seen)
+                    if col.truth:
+                        started = True
+                    done = col.clock_stop
+                if started and not done:
+                    for name, (out_t, in_t) in HANG_RULES.items():
+                        r = reports[name]
+                        last = seen.get(out_t)
+                        fed = in_t is None or (in_t in seen and now - seen[in_t] < _limit(in_t))
+                        if last is not None and now - last > _limit(out_t) and fed \
+                                and not r.failed and procs[name].poll() is None:
+                            _fail(r, "hung", t_launch)
+                if reports["plant"].returncode == 0 or done:
+                    if reports["plant"].returncode is None:
+                        try:
+                            procs["plant"].wait(timeout=5.0)
+                            reports["plant"].returncode = procs["plant"].returncode
+                        except subprocess.TimeoutExpired:
+                            pass
+                    break
+                if not started and now - t_launch > start_timeout:
+                    for r in reports.values():
+                        if not r.failed and not lively.get(r.name):
+                            _fail(r, "did not start", t_launch)
+                    break
+                if any(r.failed for r in reports.values()):
+                    if t_first_failure is None:
+                        t_first_failure = now
+                    elif now - t_first_failure > FAILURE_GRACE:
+                        break
+                if progress and now - last_line > 0.5:
+                    last_line = now
+                    _progress(col, lock, now - t_launch, reports)
+                time.sleep(0.05)
+        finally:
+            interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
+            finished.set()
+            _stop_all(procs)
+            for name, p in procs.items():
+                if reports[name].returncode is None:
+                    reports[name].returncode = p.returncode
+            pr = reports["plant"]
+            if pr.returncode == 0 and pr.failed == "liveliness lost":
+                pr.failed, pr.t_failed = "", None  # its token went with a clean end of run
+            can_stop.set()
+            can_thread.join(timeout=2.0)
+            for s in subs:
+                try:
+                    s.undeclare()
+                except Exception:
+                    pass
+            if progress:
+                sys.stderr.write("\n")
+    to_disk.put(None)
+    writer.join(timeout=30.0)
+    rec.close()
+    for name in NODE_ORDER:  # a node's last counters, written as it stopped, over its last diag
+        try:
+            col.diag[name] = json.loads(final_diag_path(run_dir, name).read_text())
+        except (OSError, ValueError):
+            pass
+    summary = _summary(scn, col, dec, reports, time.monotonic() - t_launch, run_dir)
+    summary["interrupted"] = interrupted
+    write_summary(run_dir, summary)
+    return LaunchResult(run_dir, summary, reports)
+
+
+def _fail(r: NodeReport, why: str, t_launch: float) -> None:
+    r.failed, r.t_failed, r.t_failed_unix = why, time.monotonic() - t_launch, time.time()
+
+
+def _record_can(rig: Any, rec: McapRecorder, stop: threading.Event) -> None:
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.config import BusConfig
+
+    try:
+        bus = open_bus(BusConfig.from_dict({**rig.can, "pace": False}))
+    except Exception:
+        return
+    with bus:
+        while not stop.is_set():
+            f = bus.recv(0.1)
+            if f is not None:
+                rec.write_can(f.arbitration_id, f.data, time.time_ns(), f.is_extended_id)
+
+
+def _stop_all(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGTERM what we started (by PID), then SIGKILL after a grace period."""
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                p.send_signal(signal.SIGCONT)  # a SIGSTOPped node must run to handle SIGTERM
+                p.terminate()
+            except ProcessLookupError:
+                pass
+    end = time.monotonic() + 5.0
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5.0)
+
+
+def _progress(col: _Collector, lock: threading.Lock, wall: float,
+              reports: dict[str, NodeReport]) -> None:
+    with lock:
+        t = col.last_t
+        ex, ey, ez = col.last_err
+    rtf = t / wall if wall > 0 else 0.0
+    bad = ", ".join(f"{r.name} {r.failed}" for r in reports.values() if r.failed)
+    sys.stderr.write(f"\rt = {t:7.1f} s  {rtf:6.1f}x real time  error along {ex:+.3f} lateral "
+                     f"{ey:+.3f} vertical {ez:+.3f} m  {bad}   ")
+    sys.stderr.flush()
+
+
+def _summary(scn: Any, col: _Collector, dec: TopicDecoder, reports: dict[str, NodeReport],
+             wall: float, run_dir: Path) -> dict[str, Any]:
+    ks = sorted(col.truth)
+    out: dict[str, Any] = {"scenario": scn.name, "seed": scn.seed, "clock": scn.rig.clock}
+    cols: dict[str, np.ndarray] = {}
+    if ks:
+        t = np.array([col.truth[k]["t"] for k in ks])
+        cols["t"] = t
+        for name in ("x", "y", "z", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r"):
+            cols[name] = np.array([col.truth[k][name] for k in ks])
+        ref = scn.reference.desired_array(t)
+        for name, v in ref.items():
+            if name != "t":
+                cols[f"ref_{name}"] = np.asarray(v)
+        nan = math.nan
+
+        def series(src: dict, field: str, default: float = nan) -> np.ndarray:
+            return np.array([src[k][field] if k in src else default for k in ks], dtype=float)
+
+        for f in ("x", "y", "z", "phi", "theta", "psi", "u", "q", "r", "vn", "ve", "vd"):
+            cols[f"meas_{f}"] = series(col.nav, f)
+        for f in ("n", "delta_s", "delta_r"):
+            cols[f"cmd_{f}"] = series(col.command, f)
+            cols[f"act_{f}"] = series(col.truth, f"act_{f}")
+        for f in ("ex", "ey", "ez", "h_u", "h_q", "h_r", "hf_u", "hf_q", "hf_r"):
+            cols[f] = series(col.command, f)
+        cols["status"] = series(col.command, "status", 0)
+        for ch in ("n", "s", "r"):
+            cols[f"lim_{ch}"] = series(col.applied, f"lim_{ch}", 0)
+        missing = [k for k in ks if k not in col.command]
+        s = summarize(scn, {k: (np.nan_to_num(v, nan=0.0) if k.startswith("cmd_") else v)
+                            for k, v in cols.items()})
+        out.update(s)
+        out["steps"] = {"truth": len(ks), "command": len(col.command),
+                        "applied": len(col.applied), "missing_command": len(missing)}
+        write_timeseries(run_dir, cols)
+    out["nodes"] = {n: {"pid": r.pid, "returncode": r.returncode, "failed": r.failed,
+                        "t_failed_s": r.t_failed, "t_failed_unix": r.t_failed_unix}
+                    for n, r in reports.items()}
+    out["failed_nodes"] = [n for n, r in reports.items() if r.failed]
+    out["drops"] = {"launcher_decode_errors": dict(dec.errors)}
+    for n, d in col.diag.items():
+        out["drops"][f"{n}"] = {k: v for k, v in d["counters"].items()
+                                if "error" in k or "drop" in k or "reject" in k or "timeout" in k}
+    out["node_stats"] = {n: d["stats"] for n, d in col.diag.items()}
+
+    def pct(node: str, name: str) -> dict[str, float]:
+        st = out["node_stats"].get(node, {})
+        return {q: st[f"{name}.{q}"] for q in ("p50", "p99", "max", "n") if f"{name}.{q}" in st}
+
+    out["latency"] = {  # seconds; wall clock only (lockstep has no real-time meaning)
+        "control_tick_lateness_s": pct("plant", "tick_lateness_s"),
+        "nav_to_can_frame_s": pct("driver", "latency_nav_to_can_s"),
+        "controller_reaction_s": pct("controller", "reaction_nav_to_command_s"),
+    }
+    out["node_counters"] = {n: d["counters"] for n, d in col.diag.items()}
+    out["param_changes"] = [{k: e[k] for k in ("t", "k", "node", "who", "source", "outcome",
+                                               "version", "old", "new", "refused")}
+                            for e in sorted(col.params, key=lambda e: (e["k"], e["node"],
+                                                                       e["version"]))]
+    sim_t = float(cols["t"][-1]) if ks else 0.0
+    out["timing"] = {"wall_time_s": wall, "real_time_factor": sim_t / wall if wall else None}
+    return out

@@ -1,0 +1,351 @@
+"""Scenario files: one TOML names vehicle, reference, controller, limits, sensors, current,
+duration, seed and output. Loaded once, validated into frozen objects, with a stated precedence:
+
+    built-in defaults  <  scenario file  <  --set key=value overrides (dotted keys)
+
+Unknown sections or keys are errors (a typo must not silently run the defaults).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from controller.gains import Gains, GainsError, UnstableGains
+from controller.tde import ControllerConfigError, ControllerParams
+from drivers.limits import FinLimits, LimitConfigError, ThrusterLimits
+from hil.params.declarations import ParamError
+from plant.actuators import ActuatorParams, ActuatorParamsError
+from plant.sensors import SensorConfig, SensorConfigError
+from plant.vehicle import Vehicle, VehicleError, load_vehicle
+
+__all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_scenarios", "resolve_path",
+           "parse_overrides", "DEFAULTS", "COMMAND_PATHS"]
+
+
+COMMAND_PATHS = ("direct", "driver")
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the message names the key."""
+
+
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "run": {"name": "run", "duration": 0.0, "seed": 1, "output": "runs", "plant_rate": 10.0,
+            # hil sim: "direct" (controller -> actuator dynamics) or "driver" (through the CAN
+            # driver's pure core and the emulated devices, rig.driver/jitter/devices apply)
+            "command_path": "direct"},
+    "vehicle": {"name": "remus100"},
+    "reference": {"type": "figure8"},
+    "controller": {
+        "attitude": "flight_path", "period": 0.1, "window": 128,
+        "beta_u": 0.7, "beta_q": 0.0, "beta_r": 0.0,
+        # inertial gains as fractions of the vehicle's true inertia in command units at the
+        # reference speed (docs/controller.md); an absolute m_u/m_q/m_r overrides a fraction
+        "m_u_frac": 0.2, "m_q_frac": 0.3, "m_r_frac": 0.3, "m_u": None, "m_q": None, "m_r": None,
+        "k_delta_s": -1.0, "k_delta_r": -1.0, "anti_windup": True, "hold_steps": 5,
+        "gains": {},
+    },
+    "limits": {"n_max": None, "ndot_max": None, "sign": "forbid", "reverse_dwell": 1.0,
+               "fin_max_deg": None, "fin_rate_deg": None},
+    "actuators": {"thruster_tau": None, "fin_tau": None, "fin_rate_deg": None,
+                  "thruster_rate": math.inf},
+    "current": {"speed": 0.1, "direction_deg": 45.0, "vertical": 0.0},
+    "sensors": {},
+    "initial": {"offset": [0.0, 0.0, 0.0]},
+    # scheduled changes: [[schedule]] t = 60.0, set = { "controller.gains.K_y" = 0.3 }
+    "schedule": [],
+    # the multi-process rig (hil launch / hil node); see hil/node.py RigConfig
+    "rig": {"vehicle": "auv1", "clock": "lockstep", "time_scale": 1.0, "zenoh_port": 7450,
+            "zenoh_host": "127.0.0.1", "zenoh_config": "", "zenoh": {}, "can": {},
+            "driver": {}, "jitter": {}, "devices": {}, "capture": True, "secure": ""},
+}
+_FREE = {("controller", "gains"), ("sensors",), ("reference",), ("rig", "zenoh"), ("rig", "can"),
+         ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str  # file it came from ("" for a dict)
+    raw: dict[str, Any]  # the merged, resolved configuration (written to the run directory)
+    vehicle: Vehicle
+    reference: Any  # controller.reference path object
+    controller: ControllerParams
+    actuators: ActuatorParams
+    sensors: SensorConfig
+    current: tuple[float, float, float]  # m/s NED
+    duration: float
+    seed: int
+    output: str
+    plant_rate: float
+    initial_offset: tuple[float, float, float]
+    inertia_true: dict[str, float] = field(default_factory=dict)
+    # (t, Scenario in force from t on), sorted by t
+    schedule: tuple[tuple[float, "Scenario"], ...] = ()
+    # the same changes as flat scenario keys, for the rig's parameter tables
+    schedule_sets: tuple[tuple[float, dict[str, Any]], ...] = ()
+    rig: Any = None  # hil.scenario.rig.RigConfig
+    command_path: str = "direct"  # hil sim: COMMAND_PATHS
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.plant_rate * self.controller.period))
+
+
+def builtin_scenarios() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("hil").joinpath("scenarios").iterdir()
+                  if p.name.endswith(".toml"))
+
+
+def resolve_path(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.is_file():
+        return p
+    res = resources.files("hil").joinpath("scenarios", f"{name_or_path}.toml")
+    if res.is_file():
+        return Path(str(res))
+    raise ScenarioError(
+        f"scenario not found: {name_or_path!r} (a TOML file, or one of: "
+        f"{', '.join(builtin_scenarios())})")
+
+
+def _parse_value(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text  # a bare word is a string: --set controller.attitude=paper
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["controller.K_y=0.3", "run.seed=2"]`` -> nested dict."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ScenarioError(f"--set expects key=value, got {item!r}")
+        key, val = item.split("=", 1)
+        parts = key.strip().split(".")
+        if len(parts) < 2 or not all(parts):
+            raise ScenarioError(f"--set key must be section.key, got {key!r}")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ScenarioError(f"--set {key}: {p} is not a section")
+        d[parts[-1]] = _parse_value(val.strip())
+    return out
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = ()) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        here = path + (k,)
+        free = any(here[: len(f)] == f for f in _FREE) and len(here) > 1
+        if k not in out and not free:
+            where = ".".join(here)
+            known = ", ".join(sorted(out)) if out else "none"
+            raise ScenarioError(f"unknown scenario key {where!r} (known here: {known})")
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v, here)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def read_toml(path: str | Path, what: str = "") -> dict[str, Any]:
+    """A TOML file as a dict; a missing or malformed file is a ScenarioError naming it."""
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError(f"{what + ': ' if what else ''}no such file: {p}")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{what + ' ' if what else ''}{p}: {e}") from None
+
+
+def _merge_free(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Deep merge of two override trees (no key checks: load_scenario checks the result)."""
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge_free(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _num(d: dict[str, Any], key: str, where: str, positive: bool = False) -> float:
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ScenarioError(f"{where}.{key} must be a finite number, got {v!r}")
+    if positive and v <= 0:
+        raise ScenarioError(f"{where}.{key} must be > 0, got {v!r}")
+    return float(v)
+
+
+def load_scenario(name_or_path: str | Path | dict[str, Any],
+                  overrides: dict[str, Any] | None = None) -> Scenario:
+    """Load, merge and validate a scenario (file path, built-in name, or a dict)."""
+    if isinstance(name_or_path, dict):
+        data, source = name_or_path, ""
+    else:
+        p = resolve_path(name_or_path)
+        try:
+            data = tomllib.loads(p.read_text())
+        except tomllib.TOMLDecodeError as e:
+            raise ScenarioError(f"{p}: {e}") from None
+        source = str(p)
+    cfg = _merge(DEFAULTS, data)
+    if overrides:
+        cfg = _merge(cfg, overrides)
+    try:
+        scn = _build(cfg, source)
+        schedule, sets = _schedule(cfg, source)
+        return replace(scn, schedule=schedule, schedule_sets=sets)
+    except (VehicleError, ControllerConfigError, GainsError, UnstableGains, LimitConfigError,
+            ActuatorParamsError, SensorConfigError, ParamError) as e:
+        raise ScenarioError(str(e)) from None
+    except (TypeError, KeyError) as e:
+        raise ScenarioError(f"invalid scenario value: {e}") from None
+
+
+def _schedule(cfg: dict[str, Any], source: str
+              ) -> tuple[tuple[tuple[float, Scenario], ...], tuple[tuple[float, dict[str, Any]], ...]]:
+    """Each scheduled change is validated now, by building the scenario it leads to. Returns
+    (t, scenario in force from t) and (t, the change as flat scenario keys) — the rig's nodes
+    apply the latter through their parameter tables (hil/params.py), as a live set."""
+    from hil.params.declarations import flatten, scenario_changes
+
+    events = cfg["schedule"]
+    if not isinstance(events, list):
+        raise ScenarioError("schedule must be a list of tables ([[schedule]])")
+    out = []
+    sets = []
+    current = cfg
+    for i, ev in enumerate(sorted(events, key=lambda e: e.get("t", 0.0) if isinstance(e, dict) else 0)):
+        if not isinstance(ev, dict) or set(ev) != {"t", "set"} or not isinstance(ev["set"], dict):
+            raise ScenarioError(f"schedule[{i}] must have exactly t = <s> and set = {{...}}")
+        t = _num(ev, "t", f"schedule[{i}]")
+        over = parse_overrides([f"{k}={_toml_literal(v)}" for k, v in ev["set"].items()])
+        flat = flatten(over)
+        per_node, unknown = scenario_changes(flat)
+        if unknown:
+            raise ScenarioError(f"schedule[{i}]: {', '.join(unknown)} cannot change during a "
+                                f"run (schedulable: the next_step parameters of `hil param list`, "
+                                f"by their scenario keys)")
+        current = _merge(current, over)
+        scn_t = _build(current, source)
+        for node, changes in per_node.items():  # refused now, not mid-run
+            res = _node_table(node, scn_t).set(changes)
+            if not res.accepted:
+                why = "; ".join(f"{k}: {v}" for k, v in res.refused.items())
+                raise ScenarioError(f"schedule[{i}]: {why}")
+        out.append((t, scn_t))
+        sets.append((t, flat))
+    return tuple(out), tuple(sets)
+
+
+def _node_table(node: str, scn: "Scenario") -> Any:
+    from hil.params import declarations as params
+
+    if node == "controller":
+        return params.controller_table(scn.controller)
+    if node == "plant":
+        return params.plant_table(scn)
+    if node == "driver":
+        from hil.scenario.actuation import driver_config
+        return params.driver_table(*driver_config(scn))
+    from hil.scenario.actuation import device_config
+    return params.devices_table(device_config(scn))
+
+
+def _toml_literal(v: Any) -> str:
+    import tomli_w
+    return tomli_w.dumps({"v": v})[4:].strip()
+
+
+def _build(cfg: dict[str, Any], source: str) -> Scenario:
+    from controller.reference import InvalidPath, path_from_config
+
+    run = cfg["run"]
+    seed = run["seed"]
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ScenarioError(f"run.seed must be an integer >= 0, got {seed!r}")
+    plant_rate = _num(run, "plant_rate", "run", positive=True)
+    if run["command_path"] not in COMMAND_PATHS:
+        raise ScenarioError(f"run.command_path must be one of {', '.join(COMMAND_PATHS)}, "
+                            f"got {run['command_path']!r}")
+    veh = load_vehicle(cfg["vehicle"]["name"])
+    try:
+        ref = path_from_config(dict(cfg["reference"]))
+    except InvalidPath as e:
+        raise ScenarioError(f"reference: {e}") from None
+    duration = _num(run, "duration", "run")
+    if duration <= 0:
+        duration = float(ref.duration)
+    act = veh.act
+    lim = cfg["limits"]
+    thr = ThrusterLimits(
+        n_max=act["n_max"] if lim["n_max"] is None else _num(lim, "n_max", "limits"),
+        ndot_max=act["ndot_max"] if lim["ndot_max"] is None else _num(lim, "ndot_max", "limits"),
+        sign=lim["sign"], reverse_dwell=_num(lim, "reverse_dwell", "limits"))
+    fins = FinLimits(
+        delta_max=math.radians(act["fin_max_deg"] if lim["fin_max_deg"] is None
+                               else _num(lim, "fin_max_deg", "limits")),
+        rate_max=math.radians(act["fin_rate_deg"] if lim["fin_rate_deg"] is None
+                              else _num(lim, "fin_rate_deg", "limits")))
+    a = cfg["actuators"]
+    over = {k: float(a[k]) for k in ("thruster_tau", "fin_tau") if a[k] is not None}
+    if a["fin_rate_deg"] is not None:
+        over["fin_rate"] = math.radians(_num(a, "fin_rate_deg", "actuators"))
+    over["thruster_rate"] = float(a["thruster_rate"])
+    actuators = ActuatorParams.from_vehicle(dict(act), **over)
+
+    c = dict(cfg["controller"])
+    speed = float(getattr(ref, "speed", 1.3))
+    cur = cfg["current"]
+    cs, cdir = _num(cur, "speed", "current"), math.radians(_num(cur, "direction_deg", "current"))
+    current = (cs * math.cos(cdir), cs * math.sin(cdir), _num(cur, "vertical", "current"))
+    true = veh.command_inertia(speed)
+    mbar = {}
+    for ax in ("u", "q", "r"):
+        if c[f"m_{ax}"] is not None:
+            mbar[f"m_{ax}"] = _num(c, f"m_{ax}", "controller", positive=True)
+        else:
+            mbar[f"m_{ax}"] = _num(c, f"m_{ax}_frac", "controller", positive=True) * true[f"m_{ax}"]
+    gains = Gains(**{**Gains().as_dict(), **c["gains"]}) if c["gains"] else Gains()
+    unknown_gains = set(c["gains"]) - set(Gains().as_dict())
+    if unknown_gains:
+        raise ScenarioError(f"unknown gain(s) controller.gains.{', '.join(sorted(unknown_gains))}")
+    cp = ControllerParams(
+        gains=gains, window=c["window"], beta_u=c["beta_u"], beta_q=c["beta_q"],
+        beta_r=c["beta_r"], period=_num(c, "period", "controller", positive=True),
+        k_delta_s=c["k_delta_s"], k_delta_r=c["k_delta_r"], attitude=c["attitude"],
+        thruster=thr, fins=fins, anti_windup=bool(c["anti_windup"]), hold_steps=c["hold_steps"],
+        **mbar)
+    ratio = plant_rate * cp.period
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ScenarioError(
+            f"run.plant_rate ({plant_rate} Hz) must be a whole multiple of the control rate "
+            f"({1 / cp.period:g} Hz)")
+    sensors = SensorConfig(**cfg["sensors"]) if cfg["sensors"] else SensorConfig()
+    off = cfg["initial"]["offset"]
+    if not (isinstance(off, list) and len(off) == 3
+            and all(isinstance(v, (int, float)) and math.isfinite(v) for v in off)):
+        raise ScenarioError(f"initial.offset must be 3 numbers (m, NED), got {off!r}")
+    from hil.scenario.rig import RigConfig, RigConfigError
+
+    try:
+        rig = RigConfig.from_dict(cfg["rig"])
+    except (RigConfigError, TypeError) as e:
+        raise ScenarioError(str(e)) from None
+    return Scenario(
+        rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref, controller=cp,
+        actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,
+        output=str(run["output"]), plant_rate=plant_rate, command_path=run["command_path"],
+        initial_offset=tuple(float(v) for v in off), inertia_true=true)

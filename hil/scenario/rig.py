@@ -1,0 +1,59 @@
+"""The ``[rig]`` section of a scenario: who talks to whom, and how."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from hil.transport.session import node_endpoints
+from hil.transport.topics import NODES
+
+
+class RigConfigError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """The ``[rig]`` section of a scenario: who talks to whom, and how."""
+
+    vehicle: str = "auv1"
+    clock: str = "lockstep"  # lockstep | wall
+    time_scale: float = 1.0  # wall clock only: simulated seconds per real second
+    zenoh_port: int = 7450  # plant, controller, driver, devices listen on port, port+1, ...
+    zenoh_host: str = "127.0.0.1"
+    zenoh_config: str = ""  # a JSON5 file for multi-host set-ups (endpoints, routers, auth)
+    zenoh: Mapping[str, Any] = field(default_factory=dict)  # KEY=VALUE overrides
+    can: Mapping[str, Any] = field(default_factory=dict)  # hil.transport.can.config.BusConfig fields
+    driver: Mapping[str, Any] = field(default_factory=dict)  # drivers.driver.DriverConfig
+    jitter: Mapping[str, Any] = field(default_factory=dict)  # drivers.jitter.JitterConfig
+    devices: Mapping[str, Any] = field(default_factory=dict)  # drivers.devices.DeviceConfig
+    capture: bool = True  # write the CAN frames of the run to can.log
+    secure: str = ""  # a secure-profile directory (hil secure init): auth + param ACL
+
+    def __post_init__(self) -> None:
+        if not self.vehicle or "/" in self.vehicle or "*" in self.vehicle:
+            raise RigConfigError(f"rig.vehicle must be a plain name, got {self.vehicle!r}")
+        if self.clock not in ("lockstep", "wall"):
+            raise RigConfigError(f"rig.clock must be lockstep or wall, got {self.clock!r}")
+        if not (isinstance(self.time_scale, (int, float)) and self.time_scale > 0):
+            raise RigConfigError(f"rig.time_scale must be > 0, got {self.time_scale!r}")
+        for k in ("zenoh", "can", "driver", "jitter", "devices"):
+            if not isinstance(getattr(self, k), Mapping):
+                raise RigConfigError(f"rig.{k} must be a table (e.g. rig.{k}.KEY=VALUE), got "
+                                     f"{getattr(self, k)!r}")
+        if not isinstance(self.secure, str):
+            raise RigConfigError(f"rig.secure must be a directory path, got {self.secure!r}")
+        if not (isinstance(self.zenoh_port, int) and 1024 <= self.zenoh_port <= 65535 - 8):
+            raise RigConfigError(f"rig.zenoh_port must be a port number, got {self.zenoh_port!r}")
+
+    def endpoints(self) -> dict[str, str]:
+        return node_endpoints(self.zenoh_port, NODES, self.zenoh_host)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "RigConfig":
+        known = set(cls.__dataclass_fields__)
+        bad = sorted(set(d) - known)
+        if bad:
+            raise RigConfigError(f"unknown rig key(s): {', '.join(bad)}")
+        return cls(**dict(d))

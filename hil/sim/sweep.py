@@ -1,0 +1,702 @@
+"""Monte-Carlo sweeps (``hil sweep``): a scenario over a grid of settings x N seeds, in process.
+
+Every run is an ordinary :func:`hil.sim.runner.run` of ``load_scenario(SCENARIO, overrides)``; its
+overrides (the sweep's ``--set`` values, then the grid point's values, then ``run.seed``) are
+stored in its row, so ``hil sim SCENARIO --set ...`` with them gives the same numbers, bit for
+bit. On the ``driver`` command path the run seed is also the jitter schedule's seed
+(``rig.jitter.seed``) unless the sweep sets that key itself: each seed then draws its own
+delays and drops.
+
+Runs go to a pool of worker processes (one per core by default). A run that diverges is
+recorded with ``status = "diverged"``, one that raises with ``status = "error"`` and the
+exception in ``reason``; neither is dropped. Ctrl-C (or SIGTERM) stops the pool and the rows
+finished so far are written as usual, with ``interrupted`` in ``sweep.json``.
+
+Files of a sweep directory:
+
+- ``runs.csv`` / ``runs.parquet``: one row per run (:data:`RUN_COLUMNS` after the grid keys);
+  ``runs.csv`` also grows row by row while the sweep runs;
+- ``points.csv`` / ``points.parquet``: per grid point, the run counts and mean, p5, p50, p95
+  and max of each of :data:`STAT_METRICS` over the runs that completed without diverging;
+- ``sweep.json``: the sweep's settings, counts, timing; ``scenario.toml``: the resolved
+  scenario of the first run;
+- ``rms_vs_<key>.png`` per grid key and ``rms_distribution.png``.
+
+No numpy batching of vehicles: a batched integrator would not give the single runs' numbers
+bit for bit (operation order, vectorised transcendental functions), and rows that match
+``hil sim`` exactly are the contract.
+"""
+
+from __future__ import annotations
+
+import csv
+import itertools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
+
+import numpy as np
+
+from drivers.driver import CHANNELS
+from drivers.limits import Limit
+from hil.scenario.loader import ScenarioError, _parse_value, load_scenario, parse_overrides
+
+__all__ = ["GridAxis", "SweepSpec", "RunTask", "SweepResult", "parse_grid", "run_task",
+           "point_summary", "execute", "write_plots", "RUN_COLUMNS", "STAT_METRICS",
+           "STATISTICS"]
+
+_LIMIT_NAMES = tuple(f.name.lower() for f in Limit if f and f is not Limit.NONFINITE)
+_SAT_CHANNELS = ("thruster", "stern", "rudder")
+_CTRL_FLAGS = (("n", "lim_n"), ("s", "lim_s"), ("r", "lim_r"))
+
+# one row per run, after its grid values; None where a value does not apply (a run that
+# raised, or a driver counter on the direct path)
+RUN_COLUMNS: tuple[str, ...] = (
+    "index", "point", "seed", "status", "diverged", "reason", "command_path",
+    "rms_along_m", "rms_lateral_m", "rms_vertical_m", "rms_total_m", "max_error_m",
+    "chatter_rudder_deg", "chatter_stern_deg", "chatter_thruster_rpm",
+    *(f"sat_{ch}_{k}" for ch in _SAT_CHANNELS for k in ("magnitude", "rate", "sign")),
+    # control steps on which the controller's limiter f(n) flagged each limit
+    *(f"lim_{ch}_{k}" for ch, _ in _CTRL_FLAGS for k in _LIMIT_NAMES),
+    # driver path: the driver core's counters (limits per CAN channel, drops, watchdog)
+    *(f"drv_limits_{ch}_{k}" for ch in CHANNELS for k in _LIMIT_NAMES),
+    "drv_frames_dropped_jitter", "drv_rejected", "drv_watchdog_trips",
+    "held_samples", "failsafe_samples", "dvl_dropouts", "dvl_glitches",
+    "duration_s", "samples", "wall_s", "cpu_s", "overrides",
+)
+STAT_METRICS = ("rms_along_m", "rms_lateral_m", "rms_vertical_m", "rms_total_m", "max_error_m",
+                "chatter_rudder_deg", "chatter_stern_deg", "sat_thruster_magnitude",
+                "sat_stern_magnitude", "sat_rudder_magnitude")
+STATISTICS = ("mean", "p5", "p50", "p95", "max")
+# rig keys that act in process (on the driver path); other rig.* keys are for the rig only
+_DRIVER_KEYS = ("rig.jitter.", "rig.driver.", "rig.devices.")
+
+
+# --------------------------------------------------------------------------- the spec
+
+
+def _split_values(text: str) -> list[str]:
+    """``"0.1,[1, 2],'a,b'"`` -> ``["0.1", "[1, 2]", "'a,b'"]``: commas outside brackets and
+    quotes separate values."""
+    out, cur, depth, quote = [], [], 0, ""
+    for ch in text:
+        if quote:
+            cur.append(ch)
+            if ch == quote:
+                quote = ""
+            continue
+        if ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            out.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    out.append("".join(cur).strip())
+    return out
+
+
+@dataclass(frozen=True)
+class GridAxis:
+    """One grid key (dotted scenario key) and its values, with the TOML text of each."""
+
+    key: str
+    values: tuple[Any, ...]
+    texts: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        parts = self.key.split(".")
+        if len(parts) < 2 or not all(p.strip() for p in parts):
+            raise ScenarioError(f"--grid key must be section.key, got {self.key!r}")
+        if not self.values or len(self.values) != len(self.texts):
+            raise ScenarioError(f"--grid {self.key}: needs at least one value")
+        if any(t == "" for t in self.texts):
+            raise ScenarioError(f"--grid {self.key}: empty value in {','.join(self.texts)!r}")
+        if len(set(self.texts)) != len(self.texts):
+            raise ScenarioError(f"--grid {self.key}: repeated value")
+
+    @property
+    def numeric(self) -> bool:
+        return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in self.values)
+
+
+def parse_grid(items: Iterable[str]) -> tuple[GridAxis, ...]:
+    """``["rig.jitter.high=0,0.1", "current.speed=0.1,0.2"]`` -> grid axes (values as TOML)."""
+    axes: list[GridAxis] = []
+    for item in items:
+        if "=" not in item:
+            raise ScenarioError(f"--grid expects key=v1,v2,..., got {item!r}")
+        key, text = item.split("=", 1)
+        key = key.strip()
+        texts = tuple(_split_values(text))
+        axes.append(GridAxis(key, tuple(_parse_value(t) for t in texts), texts))
+    keys = [a.key for a in axes]
+    dup = sorted({k for k in keys if keys.count(k) > 1})
+    if dup:
+        raise ScenarioError(f"--grid key given twice: {', '.join(dup)}")
+    return tuple(axes)
+
+
+class RunTask(NamedTuple):
+    """One run of a sweep: its index, grid point, the point's values, seed and overrides."""
+
+    index: int
+    point: int
+    params: tuple[tuple[str, Any], ...]
+    seed: int
+    overrides: tuple[str, ...]  # --set items, in order (later ones win)
+
+
+def _set_key(item: str) -> str:
+    return item.split("=", 1)[0].strip()
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """What to sweep: ``scenario`` (built-in name or TOML file), the base ``overrides``
+    (``--set`` items), the ``grid`` (every combination of the axes' values) and the run
+    ``seeds``; ``jobs`` worker processes (0 = one per core)."""
+
+    scenario: str
+    overrides: tuple[str, ...] = ()
+    grid: tuple[GridAxis, ...] = ()
+    seeds: tuple[int, ...] = (1,)
+    jobs: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ScenarioError("a sweep needs at least one seed (--seeds N >= 1)")
+        for s in self.seeds:
+            if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+                raise ScenarioError(f"seeds must be integers >= 0, got {s!r}")
+        if len(set(self.seeds)) != len(self.seeds):
+            raise ScenarioError("seeds must not repeat")
+        if isinstance(self.jobs, bool) or not isinstance(self.jobs, int) or self.jobs < 0:
+            raise ScenarioError(f"--jobs must be an integer >= 1 (0 = every core), got "
+                                f"{self.jobs!r}")
+        for item in self.overrides:
+            if "=" not in item:
+                raise ScenarioError(f"--set expects key=value, got {item!r}")
+        keys = [_set_key(i) for i in self.overrides] + [a.key for a in self.grid]
+        if "run.seed" in keys:
+            raise ScenarioError("run.seed is set by the sweep: use --seeds N and --first-seed")
+        for a in self.grid:
+            if a.key.startswith("rig.") and not a.key.startswith(_DRIVER_KEYS):
+                raise ScenarioError(
+                    f"--grid {a.key}: has no effect in process (only rig.jitter.*, "
+                    "rig.driver.* and rig.devices.* act, on run.command_path=driver)")
+
+    @property
+    def workers(self) -> int:
+        return self.jobs or os.cpu_count() or 1
+
+    def points(self) -> list[tuple[tuple[str, Any], ...]]:
+        """Grid points in order (the last axis varies fastest); one empty point without grid."""
+        combos = itertools.product(*(range(len(a.values)) for a in self.grid))
+        return [tuple((a.key, a.values[i]) for a, i in zip(self.grid, idx)) for idx in combos]
+
+    def _point_sets(self, idx: tuple[int, ...]) -> list[str]:
+        return list(self.overrides) + [f"{a.key}={a.texts[i]}" for a, i in zip(self.grid, idx)]
+
+    def prepare(self) -> list[RunTask]:
+        """Validate every grid point (loading its scenario once) and list the runs:
+        points x seeds, point-major. Raises :class:`ScenarioError` naming the bad point, or
+        when rig.jitter/driver/devices keys are given but no point is on the driver path."""
+        pin_jitter_seed = "rig.jitter.seed" not in (
+            [_set_key(i) for i in self.overrides] + [a.key for a in self.grid])
+        tasks: list[RunTask] = []
+        any_driver = False
+        combos = list(itertools.product(*(range(len(a.values)) for a in self.grid)))
+        for p, idx in enumerate(combos):
+            sets = self._point_sets(idx)
+            params = tuple((a.key, a.values[i]) for a, i in zip(self.grid, idx))
+            try:
+                scn = load_scenario(self.scenario,
+                                    parse_overrides(sets + [f"run.seed={self.seeds[0]}"]))
+            except ScenarioError as e:
+                where = ", ".join(f"{k}={v!r}" for k, v in params) or "the base scenario"
+                raise ScenarioError(f"grid point {where}: {e}") from None
+            driver = scn.command_path == "driver"
+            any_driver = any_driver or driver
+            for seed in self.seeds:
+                extra = [f"run.seed={seed}"]
+                if driver and pin_jitter_seed:
+                    extra.append(f"rig.jitter.seed={seed}")
+                tasks.append(RunTask(len(tasks), p, params, seed, tuple(sets + extra)))
+        idle = [k for k in [_set_key(i) for i in self.overrides] + [a.key for a in self.grid]
+                if k.startswith(_DRIVER_KEYS)]
+        if idle and not any_driver:
+            raise ScenarioError(
+                f"{idle[0]} has no effect on run.command_path=direct: add --set "
+                "run.command_path=driver to run the commands through the CAN driver core")
+        return tasks
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def _empty_row(task: RunTask) -> dict[str, Any]:
+    row: dict[str, Any] = dict.fromkeys(RUN_COLUMNS)
+    row.update(index=task.index, point=task.point, seed=task.seed,
+               overrides=json.dumps(list(task.overrides)))
+    return row
+
+
+def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
+    """Run one task; always returns its row (``status`` ok | diverged | error), never raises
+    an ``Exception`` (KeyboardInterrupt passes)."""
+    from hil.sim.runner import run
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    row = _empty_row(task)
+    try:
+        res = run(_scenario_for(scenario, task))
+        row.update(_metrics(res.summary, res.columns))
+    except Exception as e:  # recorded, with its seed: a sweep never drops a run
+        row.update(status="error", diverged=False, reason=f"{type(e).__name__}: {e}")
+    row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
+    return row
+
+
+_SEED_KEYS = ("run.seed", "rig.jitter.seed")
+_cache: dict[str, Any] = {}
+
+
+def _scenario_for(scenario: str, task: RunTask) -> Any:
+    """``load_scenario(scenario, task.overrides)``. Runs of one grid point differ only in the
+    seed keys the sweep sets (:data:`_SEED_KEYS`), so the point's scenario is loaded once per
+    worker (the path's arc-length tables take most of a load) and given each run's seed:
+    ``Scenario.seed``, ``raw`` and, when the sweep set it, ``rig.jitter.seed``, in the
+    scenario and in each scheduled one — the only places ``load_scenario`` puts them
+    (tests/test_sweep.py checks rows against fresh loads)."""
+    from dataclasses import replace
+
+    seeds = {_set_key(i): i.split("=", 1)[1].strip() for i in task.overrides
+             if _set_key(i) in _SEED_KEYS}
+    rest = tuple(i for i in task.overrides if _set_key(i) not in _SEED_KEYS)
+    key = json.dumps([scenario, rest, sorted(seeds)])
+    base = _cache.get(key)
+    if base is None:
+        base = load_scenario(scenario, parse_overrides(list(task.overrides)))
+        _cache.clear()
+        _cache[key] = base
+    seed = int(seeds["run.seed"])
+    js = int(seeds["rig.jitter.seed"]) if "rig.jitter.seed" in seeds else None
+
+    def reseed(sc: Any) -> Any:
+        raw = {**sc.raw, "run": {**sc.raw["run"], "seed": seed}}
+        rig = sc.rig
+        if js is not None:
+            raw["rig"] = {**raw["rig"], "jitter": {**raw["rig"]["jitter"], "seed": js}}
+            rig = replace(rig, jitter={**rig.jitter, "seed": js})
+        return replace(sc, seed=seed, raw=raw, rig=rig)
+
+    return replace(reseed(base), schedule=tuple((t, reseed(sc)) for t, sc in base.schedule))
+
+
+def _metrics(s: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    m = s["table1_rms_m"]
+    ch = s["chatter_rms_step"]
+    out: dict[str, Any] = {
+        "status": "diverged" if s["diverged"] else "ok",
+        "diverged": bool(s["diverged"]),
+        "reason": s["diverged_reason"],
+        "command_path": s.get("command_path", "direct"),
+        "rms_along_m": m["along_track"], "rms_lateral_m": m["lateral"],
+        "rms_vertical_m": m["vertical"], "rms_total_m": m["total"],
+        "max_error_m": s["max_error_m"],
+        "chatter_rudder_deg": ch["rudder_deg"], "chatter_stern_deg": ch["stern_deg"],
+        "chatter_thruster_rpm": ch["thruster_rpm"],
+        "held_samples": s["held_samples"], "failsafe_samples": s["failsafe_samples"],
+        "dvl_dropouts": s["sensor_events"].get("dvl_dropouts", 0),
+        "dvl_glitches": s["sensor_events"].get("dvl_glitches", 0),
+        "duration_s": s["duration_s"], "samples": s["samples"],
+    }
+    for c in _SAT_CHANNELS:
+        for k in ("magnitude", "rate", "sign"):
+            out[f"sat_{c}_{k}"] = s["saturation_share"][c][k]
+    for c, col in _CTRL_FLAGS:
+        flags = cols[col].astype(np.int64)
+        for k in _LIMIT_NAMES:
+            out[f"lim_{c}_{k}"] = int(np.count_nonzero(flags & int(Limit[k.upper()])))
+    drv = s.get("driver")
+    if drv is not None:
+        c = drv["counters"]
+        for chn in CHANNELS:
+            for k in _LIMIT_NAMES:
+                out[f"drv_limits_{chn}_{k}"] = c[f"limits.{chn}.{k}"]
+        out["drv_frames_dropped_jitter"] = c["frames.dropped_jitter"]
+        out["drv_rejected"] = sum(v for key, v in c.items() if key.startswith("rejected."))
+        out["drv_watchdog_trips"] = c["watchdog.trips"]
+    return out
+
+
+# --------------------------------------------------------------------------- summaries
+
+
+def _stats(values: Sequence[float]) -> dict[str, float | None]:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    if a.size == 0:
+        return dict.fromkeys(STATISTICS)
+    p5, p50, p95 = np.percentile(a, [5.0, 50.0, 95.0])
+    return {"mean": float(a.mean()), "p5": float(p5), "p50": float(p50), "p95": float(p95),
+            "max": float(a.max())}
+
+
+def point_summary(rows: Sequence[Mapping[str, Any]], grid: Sequence[GridAxis],
+                  n_points: int | None = None) -> list[dict[str, Any]]:
+    """Per grid point: its values, run counts by status, and :data:`STATISTICS` of each of
+    :data:`STAT_METRICS` over its ``ok`` runs (diverged and failed runs only counted)."""
+    by_point: dict[int, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        by_point.setdefault(int(r["point"]), []).append(r)
+    out = []
+    for p in sorted(by_point) if n_points is None else range(n_points):
+        rs = by_point.get(p, [])
+        ok = [r for r in rs if r["status"] == "ok"]
+        d: dict[str, Any] = {"point": p}
+        if rs:
+            d.update({a.key: rs[0][a.key] for a in grid})
+        d.update(runs=len(rs), ok=len(ok),
+                 diverged=sum(r["status"] == "diverged" for r in rs),
+                 error=sum(r["status"] == "error" for r in rs))
+        for m in STAT_METRICS:
+            for k, v in _stats([r[m] for r in ok]).items():
+                d[f"{m}_{k}"] = v
+        out.append(d)
+    return out
+
+
+# --------------------------------------------------------------------------- files
+
+
+def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(columns)
+        for r in rows:
+            w.writerow(_csv_value(r[c]) for c in columns)
+
+
+def _csv_value(v: Any) -> Any:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ""
+    return v
+
+
+def _write_parquet(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    data = {}
+    for c in columns:
+        vals = [r[c] for r in rows]
+        if all(v is None or isinstance(v, (list, tuple)) for v in vals):
+            vals = [None if v is None else json.dumps(v) for v in vals]
+        data[c] = pa.array(vals)
+    pq.write_table(pa.table(data), path, compression="zstd")
+
+
+class _RowLog:
+    """``runs.csv`` written row by row as runs finish (rewritten sorted at the end)."""
+
+    def __init__(self, path: Path, columns: Sequence[str]) -> None:
+        self.columns = list(columns)
+        self._fh = open(path, "w", newline="")
+        self._w = csv.writer(self._fh)
+        self._w.writerow(self.columns)
+        self._fh.flush()
+
+    def add(self, row: Mapping[str, Any]) -> None:
+        self._w.writerow(_csv_value(row[c]) for c in self.columns)
+        self._fh.flush()
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+# --------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """A one-line progress bar with ETA on ``stream`` (redrawn on a terminal, a line per 10 %
+    otherwise)."""
+
+    def __init__(self, total: int, stream: Any = None, width: int = 28) -> None:
+        self.total = total
+        self.stream = sys.stderr if stream is None else stream
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.width = width
+        self.t0 = time.monotonic()
+        self._last_draw = -math.inf
+        self._last_decile = -1
+
+    def line(self, done: int, bad: int) -> str:
+        el = time.monotonic() - self.t0
+        frac = done / self.total if self.total else 1.0
+        fill = int(round(frac * self.width))
+        eta = el / done * (self.total - done) if done else math.nan
+        eta_s = "--" if not math.isfinite(eta) else f"{eta:.0f} s"
+        extra = f", {bad} diverged/failed" if bad else ""
+        return (f"[{'#' * fill}{'.' * (self.width - fill)}] {done}/{self.total} "
+                f"{frac:4.0%}  {el:.0f} s elapsed, eta {eta_s}{extra}")
+
+    def update(self, done: int, bad: int, final: bool = False) -> None:
+        now = time.monotonic()
+        if self.tty:
+            if final or now - self._last_draw >= 0.1:
+                self._last_draw = now
+                end = "\n" if final else ""
+                print("\r" + self.line(done, bad), end=end, file=self.stream, flush=True)
+        else:
+            dec = int(10 * done / self.total) if self.total else 10
+            if dec > self._last_decile or (final and dec < 10):
+                self._last_decile = dec
+                print(self.line(done, bad), file=self.stream, flush=True)
+
+
+# --------------------------------------------------------------------------- running
+
+
+@dataclass
+class SweepResult:
+    run_dir: Path
+    rows: list[dict[str, Any]]
+    points: list[dict[str, Any]]
+    interrupted: bool
+    wall_s: float
+    info: dict[str, Any]
+    plots: list[Path]
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _warm_up(tasks: Sequence[RunTask], scenario: str) -> None:
+    """Imports and caches the workers would otherwise each pay for (they fork from here)."""
+    import scipy.optimize  # noqa: F401  (initial_state's trim solve)
+
+    from drivers.codec import load_database
+    from hil.sim import runner as sim  # noqa: F401
+
+    load_database()
+    if tasks:
+        load_scenario(scenario, parse_overrides(list(tasks[0].overrides)))
+
+
+def _pool_context() -> Any:
+    import multiprocessing as mp
+
+    methods = mp.get_all_start_methods()
+    return mp.get_context("fork" if "fork" in methods else methods[0])
+
+
+def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
+            stream: Any = None, plots: bool = True,
+            on_row: Callable[[dict[str, Any]], None] | None = None) -> SweepResult:
+    """Run every task of ``spec`` into ``run_dir`` (created); see the module docstring."""
+    from hil.results.rundir import write_scenario
+
+    t_start = time.perf_counter()
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tasks = spec.prepare()
+    first = load_scenario(spec.scenario, parse_overrides(list(tasks[0].overrides)))
+    write_scenario(run_dir, first.raw)
+    grid_keys = [a.key for a in spec.grid]
+    columns = grid_keys + [c for c in RUN_COLUMNS if c not in grid_keys]
+    log = _RowLog(run_dir / "runs.csv", columns)
+    rows: list[dict[str, Any]] = []
+    interrupted = False
+    workers = min(spec.workers, len(tasks))
+    _warm_up(tasks, spec.scenario)
+    bar = Progress(len(tasks), stream) if progress else None
+    old_term = signal.getsignal(signal.SIGTERM)
+
+    def on_term(signum: int, frame: Any) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    in_main = _in_main_thread()
+    if in_main:
+        signal.signal(signal.SIGTERM, on_term)
+    t0 = time.perf_counter()
+
+    def take(row: dict[str, Any]) -> None:
+        task = tasks[row["index"]]
+        row.update(dict(task.params))
+        rows.append(row)
+        log.add(row)
+        if on_row is not None:
+            on_row(row)
+        if bar:
+            bar.update(len(rows), sum(r["status"] != "ok" for r in rows))
+
+    pool = None
+    try:
+        if workers <= 1:
+            for task in tasks:
+                take(run_task(spec.scenario, task))
+        else:
+            from functools import partial
+
+            pool = _pool_context().Pool(workers, initializer=_ignore_sigint)
+            for row in pool.imap_unordered(partial(run_task, spec.scenario), tasks):
+                take(row)
+            pool.close()
+            pool.join()
+            pool = None
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        if in_main:
+            signal.signal(signal.SIGTERM, old_term)
+        log.close()
+    t1 = time.perf_counter()
+    wall = t1 - t0
+    if bar:
+        bar.update(len(rows), sum(r["status"] != "ok" for r in rows), final=True)
+    rows.sort(key=lambda r: r["index"])
+    n_points = len(spec.points())
+    points = point_summary(rows, spec.grid, n_points)
+    _write_csv(run_dir / "runs.csv", rows, columns)
+    _write_parquet(run_dir / "runs.parquet", rows, columns)
+    done_points = [p for p in points if p["runs"]]
+    pcols = ["point", *grid_keys, "runs", "ok", "diverged", "error",
+             *(f"{m}_{k}" for m in STAT_METRICS for k in STATISTICS)]
+    _write_csv(run_dir / "points.csv", done_points, pcols)
+    _write_parquet(run_dir / "points.parquet", done_points, pcols)
+    t2 = time.perf_counter()
+    written = write_plots(run_dir, rows, spec.grid) if (plots and rows) else []
+    t3 = time.perf_counter()
+    sim_s = sum(r["duration_s"] or 0.0 for r in rows)
+    info = {
+        "scenario": spec.scenario, "set": list(spec.overrides),
+        "grid": {a.key: list(a.values) for a in spec.grid}, "seeds": list(spec.seeds),
+        "jobs": workers, "runs_planned": len(tasks), "runs_done": len(rows),
+        "ok": sum(r["status"] == "ok" for r in rows),
+        "diverged": sum(r["status"] == "diverged" for r in rows),
+        "error": sum(r["status"] == "error" for r in rows),
+        "interrupted": interrupted,
+        # wall_time_s: the runs (pool start to the last row); the phases around them apart
+        "timing": {"wall_time_s": wall, "prepare_s": t0 - t_start, "write_s": t2 - t1,
+                   "plots_s": t3 - t2, "simulated_s": sim_s,
+                   "aggregate_real_time_factor": sim_s / wall if wall > 0 else None,
+                   "wall_s_in_runs": sum(r["wall_s"] or 0.0 for r in rows),
+                   "cpu_s_in_runs": sum(r["cpu_s"] or 0.0 for r in rows)},
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    from hil.transport.messages import json_safe
+
+    (run_dir / "sweep.json").write_text(json.dumps(json_safe(info), indent=2) + "\n")
+    return SweepResult(run_dir, rows, points, interrupted, wall, info, written)
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+# --------------------------------------------------------------------------- plots
+
+_RMS = (("rms_along_m", "along-track"), ("rms_lateral_m", "lateral"),
+        ("rms_vertical_m", "vertical"), ("rms_total_m", "total"))
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _hashable(v: Any) -> str:
+    return json.dumps(v, sort_keys=True, default=str)
+
+
+def _label(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def write_plots(run_dir: str | Path, rows: Sequence[Mapping[str, Any]],
+                grid: Sequence[GridAxis]) -> list[Path]:
+    """``rms_vs_<key>.png`` for each grid key (median and p5-p95 of each Table-1 RMS over the
+    seeds, one line per combination of the other keys, every run as a dot) and
+    ``rms_distribution.png`` (histograms over all completed runs)."""
+    run_dir = Path(run_dir)
+    plt = _plt()
+    out: list[Path] = []
+    ok = [r for r in rows if r["status"] == "ok"]
+    bad = len(rows) - len(ok)
+    for axis in grid:
+        others = [a for a in grid if a is not axis]
+        combos = sorted({_hashable(tuple(r[a.key] for a in others)) for r in ok})
+        if len(combos) > 8:  # too many lines: pool the other keys
+            others, combos = [], [_hashable(())]
+        xs = list(axis.values)
+        fig, axs = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
+        for ax, (metric, title) in zip(axs.flat, _RMS):
+            for ci, combo in enumerate(combos):
+                sel = [r for r in ok if _hashable(tuple(r[a.key] for a in others)) == combo]
+                xv, med, lo, hi = [], [], [], []
+                for i, v in enumerate(xs):
+                    vals = [r[metric] for r in sel if r[axis.key] == v]
+                    if not vals:
+                        continue
+                    st = _stats(vals)
+                    x = float(v) if axis.numeric else float(i)
+                    xv.append(x)
+                    med.append(st["p50"])
+                    lo.append(st["p5"])
+                    hi.append(st["p95"])
+                    ax.plot([x] * len(vals), vals, ".", color=f"C{ci}", alpha=0.25, ms=4)
+                name = ", ".join(f"{a.key}={_label(c)}" for a, c in zip(others, json.loads(combo)))
+                ax.plot(xv, med, "-o", color=f"C{ci}", lw=1.5, ms=4,
+                        label=(name or "median") + " (p5-p95 band)")
+                ax.fill_between(xv, lo, hi, color=f"C{ci}", alpha=0.15)
+            ax.set_title(f"{title} RMS")
+            ax.set_ylabel("m")
+            ax.grid(alpha=0.3)
+            if not axis.numeric:
+                ax.set_xticks(range(len(xs)), [_label(v) for v in xs])
+        for ax in axs[1]:
+            ax.set_xlabel(axis.key)
+        axs[0, 0].legend(fontsize=7)
+        fig.suptitle(f"Table-1 RMS vs {axis.key} ({len(ok)} runs"
+                     + (f"; {bad} diverged/failed, not shown" if bad else "") + ")", fontsize=10)
+        p = run_dir / f"rms_vs_{axis.key.replace('.', '_')}.png"
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        out.append(p)
+    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
+    for ax, (metric, title) in zip(axs.flat, _RMS):
+        vals = [r[metric] for r in ok]
+        if vals:
+            ax.hist(vals, bins=min(30, max(5, len(vals) // 3)), color="C0", alpha=0.8)
+        ax.set_title(f"{title} RMS over {len(vals)} runs")
+        ax.set_xlabel("m")
+        ax.grid(alpha=0.3)
+    p = run_dir / "rms_distribution.png"
+    fig.savefig(p, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    out.append(p)
+    return out

@@ -1,0 +1,422 @@
+"""CAN bus back-ends behind one small interface, paced at the configured bitrate.
+
+``open_bus(BusConfig(...))`` gives a :class:`CanBus` over one of
+
+- ``virtual``: python-can's in-process bus (unit tests);
+- ``udp_multicast``: python-can's UDP multicast bus, the rig's cross-process bus on this host.
+  Only an **interface-local IPv6 group** (``ff01::/16``) is accepted and the hop limit is
+  always 0, so frames never leave the host (docs: environment.md). Two deviations from plain
+  python-can, both for correctness: frames are sent from a second socket on an ephemeral
+  port, so a bus can drop its own looped-back frames by their source port (python-can's
+  udp_multicast delivers a bus its own frames even with ``receive_own_messages=False``), and
+  the receive buffer is raised to up to 4 MiB so a stalled receiver does not lose a burst,
+  and ``IPV6_MULTICAST_ALL`` is turned off so two groups on one port do not hear each other.
+  The wire format stays python-can's (msgpack), so ``can.viewer`` etc. interoperate;
+- ``socketcan``: Linux kernel CAN (``can0``, ``vcan0``), receive buffer raised as for
+  udp_multicast; :class:`BusUnavailable` where the kernel has no CAN support (these build
+  machines: the tests run it in a QEMU guest, hil/vm.py).
+
+Pacing: a frame occupies the bus for :func:`frame_bits` bit times (the real stuffed length of
+that frame, CRC-15 included). ``send`` waits (sleep to ~200 µs before the slot, then
+busy-wait) until the previous frame's slot has ended, so traffic is shaped like a real bus at
+the bitrate; a sender that is late does not catch up (the bus was idle meanwhile).
+
+Faults are data: a send that fails at the transport is counted in ``stats()["errors"]`` and
+returns NaN; undecodable datagrams are counted and skipped. Exceptions are raised only at
+set-up (:class:`BusConfigError`, :class:`BusUnavailable`) and for programming errors (bad id
+or data length, using a closed bus).
+
+Clocks: ``clock`` (default ``time.monotonic``) stamps frames and drives pacing and the load
+window; ``sleep`` waits. Both are injectable for tests. Receive timeouts are OS timeouts (real
+time). The pure pieces (:func:`frame_bits`, :class:`BusPacer`, :class:`LoadMeter`) read no clock.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import select
+import socket
+import sys
+import threading
+import time
+from typing import Any, Callable, Mapping
+
+from drivers.bustiming import LOAD_WINDOW, BusPacer, LoadMeter, frame_bits
+from hil.runtime import sleep_until
+from hil.transport.can.capture import CaptureWriter
+from hil.transport.can.config import (
+    BusClosedError,
+    BusConfig,
+    BusUnavailable,
+    Frame,
+    socketcan_available,
+)
+
+_IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)  # Linux value
+
+
+RCVBUF = 4 * 1024 * 1024  # bytes asked for the udp receive buffer (kernel caps at rmem_max)
+
+
+_OPEN: dict[int, CanBus] = {}  # every open CanBus of this process (leak checks in tests)
+
+
+_OPEN_LOCK = threading.Lock()
+
+
+def open_buses() -> list[CanBus]:
+    """The buses of this process that are open now."""
+    with _OPEN_LOCK:
+        return list(_OPEN.values())
+
+
+class _Backend:
+    """Transport of one interface: raw send/recv, no pacing, no stats."""
+
+    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None: ...
+
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None: ...
+
+    def fileno(self) -> int:
+        return -1
+
+    def close(self) -> None: ...
+
+    skipped = 0  # received datagrams/frames that were not classic data frames
+
+
+def _raise_rcvbuf(sock: socket.socket) -> None:
+    """Ask for a ``RCVBUF`` receive buffer, so a receiver that stalls does not lose a burst."""
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF)
+            break
+        except OSError:  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped
+            continue
+
+
+_SO_ATTACH_FILTER = 26  # Linux
+
+
+def _drop_own_port(sock: socket.socket, port: int) -> Any:
+    """Linux: a classic BPF socket filter dropping datagrams whose UDP source port is
+    ``port`` (this bus's own looped-back frames) in the kernel, so the receiver is not woken
+    for them. Returns the filter's buffer (keep it alive), or None where not supported —
+    the receive loop filters by source port anyway."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+    import struct
+
+    insns = [(0x28, 0, 0, 0),  # ldh [0]: UDP source port (the filter sees the UDP header)
+             (0x15, 0, 1, port),  # jeq #port: drop, else accept
+             (0x06, 0, 0, 0),  # ret #0
+             (0x06, 0, 0, 0xFFFFFFFF)]  # ret #-1: the whole datagram
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *i) for i in insns))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_ATTACH_FILTER,
+                        struct.pack("HP", len(insns), ctypes.addressof(code)))
+    except OSError:
+        return None
+    return code
+
+
+class _PythonCanBackend(_Backend):
+    """virtual and socketcan: python-can's own bus does everything."""
+
+    def __init__(self, bus: Any) -> None:
+        import can
+
+        self._can = can
+        self._bus = bus
+
+    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        self._bus.send(self._can.Message(arbitration_id=arbitration_id, data=data,
+                                         is_extended_id=is_extended_id, is_fd=False))
+
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            msg = self._bus.recv(timeout)
+            if msg is None:
+                return None
+            if not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd):
+                return msg.arbitration_id, bytes(msg.data), msg.is_extended_id
+            self.skipped += 1
+            if deadline is not None:
+                timeout = max(0.0, deadline - time.monotonic())
+
+    def fileno(self) -> int:
+        try:
+            return int(self._bus.fileno())
+        except (NotImplementedError, AttributeError, OSError):
+            return -1
+
+    def close(self) -> None:
+        self._bus.shutdown()
+
+
+class _UdpBackend(_Backend):
+    """python-can udp_multicast (socket set-up, group join, wire format) plus a send socket
+    of our own, so our own looped-back frames can be recognised by source port."""
+
+    def __init__(self, cfg: BusConfig) -> None:
+        import can
+        from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+        self._can, self._pack, self._unpack = can, pack_message, unpack_message
+        self._own = not cfg.receive_own_messages
+        try:
+            self._bus = can.Bus(interface="udp_multicast", channel=cfg.channel, port=cfg.port,
+                                hop_limit=0, fd=False)
+        except (can.CanError, OSError) as e:
+            raise BusUnavailable(f"cannot open udp_multicast {cfg.channel} port {cfg.port}: "
+                                 f"{e}") from e
+        self._rx: socket.socket | None = None
+        self._tx: socket.socket | None = None
+        try:
+            self._rx = socket.socket(fileno=os.dup(self._bus.fileno()))
+            _raise_rcvbuf(self._rx)
+            if sys.platform.startswith("linux"):
+                # Linux delivers to a socket every group joined by anyone on its port unless
+                # IPV6_MULTICAST_ALL is off: without this, two groups on one port hear each other.
+                try:
+                    self._rx.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+                except OSError:  # kernel < 4.20: groups on one port are not isolated
+                    pass
+            tx = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+            self._tx = tx
+            tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS, 0)
+            tx.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_LOOP, 1)
+            tx.bind(("::", 0))
+            self._own_port = tx.getsockname()[1]
+            self._filter = _drop_own_port(self._rx, self._own_port) if self._own else None
+        except OSError as e:
+            self.close()
+            raise BusUnavailable(f"cannot set up udp_multicast sockets: {e}") from e
+        self._dest = (cfg.channel, cfg.port, 0, 0)
+
+    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        msg = self._can.Message(timestamp=0.0, arbitration_id=arbitration_id, data=data,
+                                is_extended_id=is_extended_id, is_fd=False)
+        assert self._tx is not None
+        self._tx.sendto(self._pack(msg), self._dest)
+
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
+        rx = self._rx
+        assert rx is not None
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            ready, _, _ = select.select([rx], [], [], timeout)
+            if not ready:
+                return None
+            payload, sender = rx.recvfrom(4096)
+            if not (self._own and sender[1] == self._own_port):
+                try:
+                    msg = self._unpack(payload, check=True)
+                except Exception:  # garbage datagram on the group: counted, skipped
+                    msg = None
+                if msg is not None and not (msg.is_error_frame or msg.is_remote_frame
+                                            or msg.is_fd):
+                    return msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id)
+                self.skipped += 1
+            if deadline is not None:
+                timeout = max(0.0, deadline - time.monotonic())
+
+    def fileno(self) -> int:
+        return self._rx.fileno() if self._rx is not None else -1
+
+    def close(self) -> None:
+        for s in (self._tx, self._rx):
+            if s is not None:
+                try:
+                    s.close()
+                except OSError:
+                    pass
+        self._tx = self._rx = None
+        self._bus.shutdown()
+
+
+class CanBus:
+    """A paced, counted CAN bus; make one with :func:`open_bus`. Usable from one sending and
+    one receiving thread at a time."""
+
+    def __init__(
+        self,
+        config: BusConfig,
+        backend: _Backend,
+        *,
+        clock: Callable[[], float] | None = None,
+        sleep: Callable[[float], None] | None = None,
+        capture: CaptureWriter | None = None,
+        load_window: float = LOAD_WINDOW,
+    ) -> None:
+        self._cfg = config
+        self._backend = backend
+        self._clock = clock or time.monotonic
+        self._sleep = sleep or time.sleep
+        self._capture = capture
+        self._pacer = BusPacer(config.bitrate)
+        self._meter = LoadMeter(config.bitrate, load_window)
+        self._lock = threading.Lock()  # the meter and counters, shared by tx and rx threads
+        self._closed = False
+        self._n = dict.fromkeys(("frames_sent", "frames_received", "bits_sent",
+                                 "bits_received", "send_errors", "capture_errors"), 0)
+        with _OPEN_LOCK:
+            _OPEN[id(self)] = self
+
+    @property
+    def config(self) -> BusConfig:
+        return self._cfg
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool = False) -> float:
+        """Send one frame, paced: returns the send time (bus clock), or NaN if the
+        transport failed (counted in ``stats()``). Bad id/data raise ValueError/TypeError."""
+        if self._closed:
+            raise BusClosedError(f"send on a closed bus ({self._cfg.interface} "
+                                 f"{self._cfg.channel})")
+        data = bytes(data)
+        bits = frame_bits(arbitration_id, data, is_extended_id)
+        clock = self._clock
+        now = clock()
+        if self._cfg.pace:
+            start = self._pacer.start_time(now)
+            if start > now:
+                now = sleep_until(start, clock, self._sleep)
+        try:
+            self._backend.send(arbitration_id, data, is_extended_id)
+        except Exception:  # transport failure (CanError, OSError, closed socket): data
+            with self._lock:
+                self._n["send_errors"] += 1
+            return math.nan
+        self._pacer.occupy(now, bits)
+        with self._lock:
+            self._n["frames_sent"] += 1
+            self._n["bits_sent"] += bits
+            self._meter.add(now, bits)
+        if self._capture is not None:
+            self._write_capture(Frame(now, arbitration_id, data, bool(is_extended_id), False))
+        return now
+
+    def recv(self, timeout: float | None = None) -> Frame | None:
+        """Next frame from the bus, or None after ``timeout`` s (None: block). A frame's
+        ``t`` is the bus clock at reception. Returns None if the bus is closed meanwhile."""
+        if self._closed:
+            raise BusClosedError(f"recv on a closed bus ({self._cfg.interface} "
+                                 f"{self._cfg.channel})")
+        try:
+            got = self._backend.recv(timeout)
+        except Exception:
+            if self._closed:  # closed by another thread while waiting
+                return None
+            raise
+        if got is None:
+            return None
+        t = self._clock()
+        arbitration_id, data, ext = got
+        try:
+            bits = frame_bits(arbitration_id, data, ext)
+        except (ValueError, TypeError):
+            bits = 0
+        with self._lock:
+            self._n["frames_received"] += 1
+            self._n["bits_received"] += bits
+            self._meter.add(t, bits)
+        frame = Frame(t, arbitration_id, data, ext, True)
+        if self._capture is not None:
+            self._write_capture(frame)
+        return frame
+
+    def _write_capture(self, frame: Frame) -> None:
+        assert self._capture is not None
+        try:
+            self._capture.write(frame)
+        except Exception:  # a full disk must not stop the loop
+            with self._lock:
+                self._n["capture_errors"] += 1
+
+    def fileno(self) -> int:
+        """File descriptor that becomes readable when a frame may be waiting (-1: none)."""
+        return -1 if self._closed else self._backend.fileno()
+
+    def stats(self) -> dict[str, float]:
+        """frames/bits sent and received, ``load`` (fraction of the bitrate over the last
+        ``load_window`` s, both directions), ``errors`` (send failures + skipped inputs +
+        capture failures) and each of them."""
+        now = self._clock()
+        with self._lock:
+            out: dict[str, float] = dict(self._n)
+            out["load"] = self._meter.load(now)
+        out["recv_skipped"] = self._backend.skipped
+        out["errors"] = out["send_errors"] + out["recv_skipped"] + out["capture_errors"]
+        return out
+
+    def close(self) -> None:
+        """Release the bus; safe to call more than once."""
+        if self._closed:
+            return
+        self._closed = True
+        with _OPEN_LOCK:
+            _OPEN.pop(id(self), None)
+        try:
+            self._backend.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> CanBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        c = self._cfg
+        where = f"{c.channel} port {c.port}" if c.interface == "udp_multicast" else c.channel
+        return (f"<CanBus {c.interface} {where} {c.bitrate} bit/s"
+                f"{' closed' if self._closed else ''}>")
+
+
+def open_bus(
+    cfg: BusConfig | Mapping[str, Any],
+    *,
+    clock: Callable[[], float] | None = None,
+    sleep: Callable[[float], None] | None = None,
+    capture: CaptureWriter | None = None,
+    load_window: float = LOAD_WINDOW,
+) -> CanBus:
+    """Open the bus ``cfg`` describes (a :class:`BusConfig` or a mapping for
+    :meth:`BusConfig.from_dict`). python-can is imported here, not at module import."""
+    if not isinstance(cfg, BusConfig):
+        cfg = BusConfig.from_dict(cfg)
+    try:
+        import can
+    except ImportError as e:  # pragma: no cover - a dependency of the project
+        raise BusUnavailable(f"python-can is not installed: {e}") from e
+    backend: _Backend
+    if cfg.interface == "udp_multicast":
+        backend = _UdpBackend(cfg)
+    elif cfg.interface == "virtual":
+        backend = _PythonCanBackend(can.Bus(interface="virtual", channel=cfg.channel,
+                                            receive_own_messages=cfg.receive_own_messages))
+    else:
+        ok, reason = socketcan_available(cfg.channel)
+        if not ok:
+            raise BusUnavailable(f"socketcan {cfg.channel}: {reason}")
+        try:
+            bus = can.Bus(interface="socketcan", channel=cfg.channel, fd=False,
+                          receive_own_messages=cfg.receive_own_messages)
+        except (can.CanError, OSError) as e:
+            raise BusUnavailable(f"cannot open socketcan {cfg.channel}: {e}") from e
+        # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
+        # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
+        _raise_rcvbuf(bus.socket)
+        backend = _PythonCanBackend(bus)
+    return CanBus(cfg, backend, clock=clock, sleep=sleep, capture=capture,
+                  load_window=load_window)

@@ -1,0 +1,235 @@
+"""The CAN bus configuration (``[rig.can]``), its errors and the frame type."""
+
+from __future__ import annotations
+
+import ipaddress
+import itertools
+import math
+import os
+import socket
+import time
+from dataclasses import dataclass, fields
+from hashlib import blake2b
+from typing import Any, Mapping, NamedTuple
+
+INTERFACES = ("virtual", "udp_multicast", "socketcan")
+
+
+DEFAULT_CHANNEL = "ff01::7079:6863:616e"  # the rig's interface-local group ("pych" "an")
+
+
+DEFAULT_PORT = 43113
+
+
+DEFAULT_BITRATE = 1_000_000  # bit/s, classic CAN maximum
+
+
+MIN_BITRATE = 10_000  # bit/s, the slowest standard CAN bitrate
+
+
+_DEFAULT_CHANNELS = {"virtual": "hil", "udp_multicast": DEFAULT_CHANNEL, "socketcan": "vcan0"}
+
+
+_RESERVED_GROUPS = {"ff01::1", "ff01::2"}  # all-nodes / all-routers, interface-local
+
+
+class CanBusError(Exception):
+    """Root of this module's errors."""
+
+
+class BusConfigError(CanBusError, ValueError):
+    """A bus configuration is invalid (raised at set-up only)."""
+
+
+class BusUnavailable(BusConfigError):
+    """The configured back-end cannot be opened on this host (e.g. no kernel CAN)."""
+
+
+class BusClosedError(CanBusError, RuntimeError):
+    """A closed bus was used (a programming error)."""
+
+
+def _check_udp_group(channel: str) -> str:
+    hint = (
+        f"udp_multicast channel must be an interface-local IPv6 multicast group in ff01::/16 "
+        f"(e.g. {DEFAULT_CHANNEL}); other groups put traffic on the network"
+    )
+    if "%" in channel:
+        raise BusConfigError(f"{hint}; got {channel!r} (no zone index)")
+    try:
+        addr = ipaddress.ip_address(channel)
+    except ValueError:
+        raise BusConfigError(
+            f"{hint}; got {channel!r}, which is not an IP address (host names are not accepted)"
+        ) from None
+    if addr.version == 4:
+        raise BusConfigError(f"{hint}; got the IPv4 address {channel!r}")
+    if int(addr) >> 112 != 0xFF01:
+        raise BusConfigError(f"{hint}; got {channel!r}, which is not in ff01::/16")
+    if addr.compressed in _RESERVED_GROUPS:
+        raise BusConfigError(f"{hint}; got the reserved group {channel!r}")
+    return addr.compressed
+
+
+def _check_ifname(channel: str) -> str:
+    if not channel or len(channel) > 15 or any(c.isspace() or c == "/" for c in channel):
+        raise BusConfigError(f"socketcan channel must be an interface name such as vcan0, got "
+                             f"{channel!r}")
+    return channel
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """Where and how to open a bus; validated at construction.
+
+    ``channel`` defaults per interface (virtual ``hil``, udp_multicast the rig's group
+    ``ff01::7079:6863:616e``, socketcan ``vcan0``). ``bitrate`` in bit/s (10 k..1 M, classic
+    CAN); ``pace`` shapes sending to that bitrate; ``port`` is used by udp_multicast only.
+    """
+
+    interface: str = "udp_multicast"
+    channel: str | None = None
+    port: int = DEFAULT_PORT
+    bitrate: int = DEFAULT_BITRATE
+    pace: bool = True
+    receive_own_messages: bool = False
+
+    def __post_init__(self) -> None:
+        if self.interface not in INTERFACES:
+            raise BusConfigError(f"interface must be one of {', '.join(INTERFACES)}, got "
+                                 f"{self.interface!r}")
+        ch = self.channel
+        if ch is None:
+            ch = _DEFAULT_CHANNELS[self.interface]
+        if not isinstance(ch, str):
+            raise BusConfigError(f"channel must be a string, got {ch!r}")
+        if self.interface == "udp_multicast":
+            ch = _check_udp_group(ch)
+        elif self.interface == "socketcan":
+            ch = _check_ifname(ch)
+        elif not ch:
+            raise BusConfigError("virtual channel must be a non-empty name")
+        object.__setattr__(self, "channel", ch)
+        if isinstance(self.port, bool) or not isinstance(self.port, int) or not (
+            1 <= self.port <= 65535
+        ):
+            raise BusConfigError(f"port must be an integer in 1..65535, got {self.port!r}")
+        b = self.bitrate
+        if isinstance(b, float) and b.is_integer():
+            b = int(b)
+            object.__setattr__(self, "bitrate", b)
+        if isinstance(b, bool) or not isinstance(b, int) or not (
+            MIN_BITRATE <= b <= DEFAULT_BITRATE
+        ):
+            raise BusConfigError(f"bitrate must be an integer in {MIN_BITRATE}..{DEFAULT_BITRATE} "
+                                 f"bit/s (classic CAN), got {self.bitrate!r}")
+        for name in ("pace", "receive_own_messages"):
+            if not isinstance(getattr(self, name), bool):
+                raise BusConfigError(f"{name} must be true or false, got "
+                                     f"{getattr(self, name)!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> BusConfig:
+        """Build from a mapping (config file or ``--bus KEY=VALUE``); strings are parsed
+        (``bitrate=500k``, ``pace=false``). An unknown key is an error naming it."""
+        if not isinstance(d, Mapping):
+            raise BusConfigError(f"bus config must be a mapping, got {type(d).__name__}")
+        known = [f.name for f in fields(cls)]
+        kw: dict[str, Any] = {}
+        for key, value in d.items():
+            if key not in known:
+                raise BusConfigError(f"unknown bus option {key!r} (known: {', '.join(known)})")
+            if isinstance(value, str):
+                if key == "port":
+                    value = _parse_int(key, value)
+                elif key == "bitrate":
+                    value = _parse_bitrate(value)
+                elif key in ("pace", "receive_own_messages"):
+                    value = _parse_bool(key, value)
+            kw[key] = value
+        return cls(**kw)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _parse_int(key: str, s: str) -> int:
+    try:
+        return int(s.strip().replace("_", ""), 10)
+    except ValueError:
+        raise BusConfigError(f"{key} must be an integer, got {s!r}") from None
+
+
+def _parse_bitrate(s: str) -> int:
+    t = s.strip().lower().replace("_", "")
+    mult = 1
+    if t.endswith(("k", "m")):
+        mult = 1000 if t[-1] == "k" else 1_000_000
+        t = t[:-1]
+    try:
+        v = float(t) * mult
+    except ValueError:
+        raise BusConfigError(f"bitrate must be a number of bit/s such as 500000 or 500k, "
+                             f"got {s!r}") from None
+    if not math.isfinite(v) or not v.is_integer():
+        raise BusConfigError(f"bitrate must be a whole number of bit/s, got {s!r}")
+    return int(v)
+
+
+def _parse_bool(key: str, s: str) -> bool:
+    t = s.strip().lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise BusConfigError(f"{key} must be true or false, got {s!r}")
+
+
+_channel_counter = itertools.count()
+
+
+def unique_udp_channel(seed: object = None) -> str:
+    """A fresh ``ff01::7079:xxxx:xxxx:xxxx`` group, distinct per call, process and time
+    (``seed``, e.g. a test name, only adds to the mix): for tests and parallel runs."""
+    key = f"{seed!r}|{os.getpid()}|{time.time_ns()}|{next(_channel_counter)}".encode()
+    low = int.from_bytes(blake2b(key, digest_size=6).digest(), "big")
+    return ipaddress.IPv6Address((0xFF01 << 112) | (0x7079 << 48) | low).compressed
+
+
+def free_port() -> int:
+    """A UDP port free on this host right now (bound to ``::``, port 0, then released)."""
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
+        s.bind(("::", 0))
+        return int(s.getsockname()[1])
+
+
+def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
+    """Whether a socketcan bus on ``channel`` can be opened here, and why not."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "this Python has no socket.AF_CAN (not Linux)"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as e:
+        return False, (f"no kernel CAN support on this host (socket(AF_CAN) failed: errno "
+                       f"{e.errno} {e.strerror}); on a Linux host run: modprobe vcan; ip link "
+                       f"add dev vcan0 type vcan; ip link set up vcan0")
+    try:
+        s.bind((channel,))
+    except OSError as e:
+        return False, (f"CAN interface {channel!r} unavailable ({e.strerror or e}); for vcan: "
+                       f"ip link add dev {channel} type vcan; ip link set up {channel}")
+    finally:
+        s.close()
+    return True, f"socketcan {channel} is up"
+
+
+class Frame(NamedTuple):
+    """One classic CAN frame: ``t`` (s, the bus clock: reception or send time),
+    ``arbitration_id``, ``data`` (0..8 bytes), ``is_extended_id``; ``is_rx`` False for
+    frames this node sent (captures)."""
+
+    t: float
+    arbitration_id: int
+    data: bytes
+    is_extended_id: bool = False
+    is_rx: bool = True
