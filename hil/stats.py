@@ -1,13 +1,67 @@
-"""Streaming statistics for the nodes' diagnostics."""
+"""The rig's one percentile, and bounded sample windows for the nodes' diagnostics.
+
+Every percentile the rig reports (node diag stats, ``summary.json``, ``hil sweep``'s
+``points.csv``, the benchmarks) is :func:`percentile`: linear interpolation between the two
+closest ranks (Hyndman & Fan type 7, numpy's and pandas' default), so "p99" means the same in
+every output.
+"""
 
 from __future__ import annotations
 
+import math
+import threading
+from collections import deque
+from typing import Iterable, Sequence
 
-def percentiles(name: str, xs: list[float]) -> dict[str, float]:
-    """p50/p99/max of the last 5,000 samples, as ``name.p50`` ... (for diag stats)."""
-    if not xs:
+__all__ = ["percentile", "percentiles", "Samples", "WINDOW"]
+
+WINDOW = 5000  # samples a node keeps per statistic (bounded memory at any rate)
+
+
+def percentile(xs: Iterable[float], q: float, *, presorted: bool = False) -> float:
+    """The ``q``-quantile (0 <= q <= 1) of ``xs`` by linear interpolation between the closest
+    ranks; NaN for no data."""
+    if not 0.0 <= q <= 1.0:
+        raise ValueError(f"q must be in [0, 1], got {q!r}")
+    s: Sequence[float] = xs if presorted and isinstance(xs, Sequence) else sorted(xs)
+    n = len(s)
+    if n == 0:
+        return math.nan
+    h = (n - 1) * q
+    lo = math.floor(h)
+    hi = min(lo + 1, n - 1)
+    return s[lo] + (h - lo) * (s[hi] - s[lo])
+
+
+def percentiles(name: str, xs: Iterable[float], n: int | None = None) -> dict[str, float]:
+    """``name.p50``, ``name.p99``, ``name.max`` and ``name.n`` (how many samples were ever
+    seen: ``n``, or the length of ``xs``) for diag stats; empty for no data."""
+    s = sorted(xs)
+    if not s:
         return {}
-    s = sorted(xs[-5000:])
-    pick = lambda q: s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))]  # noqa: E731
-    return {f"{name}.p50": pick(0.5), f"{name}.p99": pick(0.99), f"{name}.max": s[-1],
-            f"{name}.n": float(len(xs))}
+    return {f"{name}.p50": percentile(s, 0.5, presorted=True),
+            f"{name}.p99": percentile(s, 0.99, presorted=True), f"{name}.max": s[-1],
+            f"{name}.n": float(len(s) if n is None else n)}
+
+
+class Samples:
+    """The last ``window`` samples of one statistic and the count of all of them: a long run
+    keeps a fixed amount of memory, and its percentiles describe the recent window (thread-safe)."""
+
+    def __init__(self, window: int = WINDOW) -> None:
+        self._q: deque[float] = deque(maxlen=window)
+        self._lock = threading.Lock()  # added to from Zenoh callbacks, read by the diag timer
+        self.count = 0
+
+    def add(self, x: float) -> None:
+        with self._lock:
+            self._q.append(x)
+            self.count += 1
+
+    def __len__(self) -> int:
+        return len(self._q)
+
+    def percentiles(self, name: str) -> dict[str, float]:
+        with self._lock:
+            xs, n = list(self._q), self.count
+        return percentiles(name, xs, n)

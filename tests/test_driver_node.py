@@ -18,7 +18,7 @@ from hil.testing import isolated_rig
 from hil.transport.can.bus import open_bus
 from hil.transport.can.config import BusConfig
 from hil.transport.messages import encode
-from hil.transport.participant import Node
+from hil.transport.participant import Participant
 
 pytestmark = pytest.mark.slow
 
@@ -68,7 +68,7 @@ def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path):
     th.start()
     diags = []
     try:
-        with Node("controller", scn.rig) as node:  # the test plays the controller
+        with Participant("controller", scn.rig) as node:  # the test plays the controller
             node.subscribe("driver", "diag", diags.append)
             assert node.wait_matching("controller", "command", 20.0)
             for k in range(10):  # 1 s of valid commands

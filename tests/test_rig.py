@@ -166,7 +166,7 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
     import msgpack
 
     from hil.transport.messages import MESSAGES, encode
-    from hil.transport.participant import Node
+    from hil.transport.participant import Participant
 
     scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
     run_dir = tmp_path / "run"
@@ -182,7 +182,7 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
     subscribed = {("plant", "nav"): "controller", ("driver", "applied"): "controller",
                   ("driver", "feedback"): "plant", ("controller", "command"): "driver"}
     junk = [b"\xc1\xc1", msgpack.packb({"a": 1}), msgpack.packb(["nav", 7, 1.0]), b"\x00" * 70000]
-    with Node("garbage", scn.rig, listen=False) as g:
+    with Participant("garbage", scn.rig, listen=False) as g:
         pubs = {key: g.publisher(*key) for key in subscribed}
         time.sleep(0.5)
         for _ in range(20):

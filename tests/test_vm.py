@@ -529,7 +529,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     from hil.transport.can.bus import open_bus
     from hil.transport.can.capture import read_capture
     from hil.transport.can.config import BusConfig
-    from hil.transport.participant import Node
+    from hil.transport.participant import Participant
 
     rig = {"zenoh_port": free_tcp_base(4), "clock": "wall", "jitter": {"drop_prob": 0.0},
            "can": {"interface": "socketcan", "channel": "vcan0"}}
@@ -565,7 +565,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
                h_u=0.0, h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0, tau_q=0.0,
                tau_r=0.0, status=0, t_nav_pub=0.0)
     try:
-        with Node("controller", scn.rig) as node:
+        with Participant("controller", scn.rig) as node:
             assert node.wait_matching("controller", "command", 90.0), "driver never subscribed"
             t0 = time.monotonic()
             while not any(fr.arbitration_id == ids["ESC_Status"] for _, fr in frames):

@@ -37,20 +37,20 @@ def test_rig_processes_open_without_waiting_clients_wait():
 
     from hil.scenario.rig import RigConfig
     from hil.testing import free_tcp_base
-    from hil.transport.participant import Node
+    from hil.transport.participant import Participant
 
     rig = RigConfig(zenoh_port=free_tcp_base(4))
     t0 = time.monotonic()
-    with Node("controller", rig):
+    with Participant("controller", rig):
         t_node = time.monotonic() - t0
     t0 = time.monotonic()
-    with Node("status", rig, listen=False):  # nobody listens: waits the whole scouting delay
+    with Participant("status", rig, listen=False):  # nobody listens: waits the whole scouting delay
         t_client = time.monotonic() - t0
     assert t_client >= 0.4 and t_node < t_client - 0.25
     slow = RigConfig(zenoh_port=free_tcp_base(4),
                      zenoh={"open/return_conditions/connect_scouted": True})
     t0 = time.monotonic()
-    with Node("plant", slow):
+    with Participant("plant", slow):
         assert time.monotonic() - t0 >= 0.3
 
 

@@ -49,12 +49,12 @@ def cmd_status(args: argparse.Namespace) -> int:
 def _watch(rig: Any, window: float, as_json: bool) -> int:
     """Refresh every second (rates over the last ``window`` s) until Ctrl-C or SIGTERM."""
     from hil.runtime import install_stop_handlers
-    from hil.transport.participant import Node
+    from hil.transport.participant import Participant
 
     eps = endpoints_text(rig)
     tty = sys.stdout.isatty() and not as_json
     try:
-        node = Node("status", connect_only(rig), listen=False)
+        node = Participant("status", connect_only(rig), listen=False)
     except ValueError:
         raise
     except Exception as e:

@@ -16,7 +16,7 @@ class ParamClient:
     """A connect-only peer that talks to the parameter services of a running rig."""
 
     def __init__(self, rig: Any, timeout: float = 3.0, who: str | None = None):
-        from hil.transport.participant import Node
+        from hil.transport.participant import Participant
         from hil.transport.session import connect_only, endpoints_text
 
         self.rig = rig
@@ -24,7 +24,7 @@ class ParamClient:
         self.timeout = timeout
         self.who = who or default_who()
         self._endpoints = endpoints_text(rig)
-        self.node = Node("param-client", connect_only(rig), listen=False)
+        self.node = Participant("param-client", connect_only(rig), listen=False)
 
     def __enter__(self) -> "ParamClient":
         return self

@@ -8,7 +8,7 @@ polls the driver at its deadlines (jitter releases, watchdog neutral frames, hea
 Lockstep: time is the plant's clock. On tick k the driver takes command k (or, if none comes
 within ``COMMAND_WAIT`` of wall time, nothing: its watchdog then runs on simulated time), sends
 the step's frames with the heartbeat last — the devices' end-of-step mark — waits for the
-devices' status frames of that step and publishes ``feedback`` for step k.
+devices' status frames of that step and publishes ``feedback`` for step k (:class:`Lockstep`).
 
 Protocol: ``[rig.driver.protocol]`` (``esc`` = dbc | dronecan | vesc, ``fins`` = dbc |
 dronecan, and the ``dronecan`` / ``vesc`` tables; see drivers/protocol.py, docs/protocols.md)
@@ -22,206 +22,225 @@ import math
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Protocol
 
 from drivers.driver import ActuatorDriver
-from hil.params.declarations import driver_table
-from hil.params.service import ParamServer, ScheduledSets
-from hil.runtime import RigClock, install_stop_handlers
+from hil.params.declarations import ParamTable, driver_table
+from hil.rig.node import RigNode
 from hil.scenario.actuation import driver_config, protocol_profile
 from hil.scenario.initial import initial_state
-from hil.stats import percentiles as _percentiles
-from hil.transport.can.bus import open_bus
+from hil.stats import Samples
+from hil.transport.can.bus import CanBus, open_bus
 from hil.transport.can.capture import CaptureWriter
 from hil.transport.can.config import BusConfig
-from hil.transport.participant import Node
+
+__all__ = ["DriverNode", "Lockstep", "run_driver", "COMMAND_WAIT", "STATUS_WAIT"]
 
 FEEDBACK_PERIOD = 0.02  # s between feedback messages in wall mode (status frames at 50 Hz)
-
-
 COMMAND_WAIT = 0.5  # s of wall time a lockstep tick waits for its command
-
-
 STATUS_WAIT = 0.5  # s of wall time a lockstep step waits for the devices' status frames
+STATUS_IDS = frozenset({0, 1, 2, 3, 4})  # devices (ESC, FIN1..4) heard from in a lockstep step
 
 
-def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
-    rig = scn.rig
-    cfg, jit = driver_config(scn)
-    _, act0 = initial_state(scn, scn.reference.desired(0.0))
-    lockstep = rig.clock == "lockstep"
-    # lockstep: the heartbeat is the devices' end-of-step mark, so it must not be delayed
-    # into the next step; command frames are (a frame released during step k goes out with
-    # step k + 1's frames and acts from t_k+1 — delays are rounded up to the control step)
-    drv = ActuatorDriver(cfg, jitter=jit, initial=tuple(act0), protocol=protocol_profile(scn),
-                         jitter_heartbeat=not lockstep)
-    status_ids = {0, 1, 2, 3, 4}  # devices (ESC, FIN1..4) heard from in a lockstep step
-    lock = threading.RLock()  # re-entered by a scheduled parameter set inside a step
-    clock = RigClock(rig.time_scale)
-    # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
-    bus = open_bus(BusConfig.from_dict({**rig.can, "pace": rig.can.get("pace", not lockstep)}))
-    capture = CaptureWriter(run_dir / "can.log") if (run_dir and rig.capture) else None
-    latencies: list[float] = []  # wall clock: nav published -> first frame of its command
-    arrivals: list[float] = []  # wall clock: nav published -> its command received here
-    with bus, Node("driver", rig) as node:
-        install_stop_handlers(node.stop)
-        st: dict[str, Any] = {"last_fb": -math.inf, "next_k": 0}
+class DriverNode(RigNode):
+    name = "driver"
 
-        def commit(obj: Any, _changed: dict) -> None:
-            new_cfg, new_jit = obj
-            drv.set_limits(new_cfg.thruster, new_cfg.fins)
-            drv.set_jitter(new_jit)
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
+        super().__init__(scn, run_dir, duration)
+        self.cfg, self.jit = driver_config(scn)
+        _, act0 = initial_state(scn, scn.reference.desired(0.0))
+        # lockstep: the heartbeat is the devices' end-of-step mark, so it must not be delayed
+        # into the next step; command frames are (a frame released during step k goes out with
+        # step k + 1's frames and acts from t_k+1 — delays are rounded up to the control step)
+        self.drv = ActuatorDriver(self.cfg, jitter=self.jit, initial=tuple(act0),
+                                  protocol=protocol_profile(scn),
+                                  jitter_heartbeat=not self.lockstep)
+        self.lock = threading.RLock()  # re-entered by a scheduled parameter set inside a step
+        self.next_k = 0  # the first step a parameter set made now acts on
+        self.last_fb = -math.inf  # wall: when feedback was last published
+        self.latencies = Samples()  # wall clock: nav published -> first frame of its command
+        self.arrivals = Samples()  # wall clock: nav published -> its command received here
+        self.bus: CanBus | None = None
+        self.capture: CaptureWriter | None = None
+        self.stepper: Lockstep | None = None
+        self._rx: threading.Thread | None = None
 
-        def where() -> tuple[int, float]:
-            k = st["next_k"]
-            return k, (k * scn.controller.period if lockstep else clock.now())
+    def configure(self) -> None:
+        # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
+        can = self.rig.can
+        self.bus = open_bus(BusConfig.from_dict({**can, "pace": can.get("pace",
+                                                                        not self.lockstep)}))
+        if self.run_dir and self.rig.capture:
+            self.capture = CaptureWriter(self.run_dir / "can.log")
 
-        # live parameters: limits and jitter act from the next command on
-        params = ParamServer(node, driver_table(cfg, jit, commit), lock, where)
-        schedule = ScheduledSets(scn, "driver")
+    # -- parameters: limits and jitter act from the next command on ----------------------
+    def param_table(self) -> ParamTable:
+        return driver_table(self.cfg, self.jit, self._commit)
 
-        def scheduled(t: float) -> None:
-            for changes in schedule.due(t):
-                params.apply(changes, "schedule", "schedule")
+    def _commit(self, obj: Any, _changed: dict) -> None:
+        new_cfg, new_jit = obj
+        self.drv.set_limits(new_cfg.thruster, new_cfg.fins)
+        self.drv.set_jitter(new_jit)
 
-        def send(frames: list, t_nav_pub: float | None = None) -> None:
-            # the heartbeat goes last: in lockstep it tells the devices the step is complete
-            first = True
-            for fr in sorted(frames, key=lambda f: f.kind == "heartbeat"):
-                bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
-                if first and t_nav_pub is not None:
-                    # end-to-end: plant state published -> first frame of its command on the bus
-                    latencies.append(time.monotonic() - t_nav_pub)
-                    first = False
-                if capture:
-                    capture.write_sent(fr.arbitration_id, fr.data, fr.is_extended_id)
+    @property
+    def param_lock(self) -> Any:
+        return self.lock
 
-        def apply(now: float, msg: dict[str, Any]) -> tuple[list, dict[str, Any]]:
-            """The command through the driver core: its frames, and the ``applied`` message
-            (published after the frames are on the bus: the bus is the critical path)."""
-            res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"])
-            applied = {"k": msg["k"], "t": now, "n": res.n, "delta_s": res.delta_s,
-                       "delta_r": res.delta_r, "lim_n": int(res.flags_n),
-                       "lim_s": int(res.flags_s), "lim_r": int(res.flags_r),
-                       "accepted": res.accepted, "state": drv.state_name}
-            return drv.poll(now), applied
+    def param_where(self) -> tuple[int, float]:
+        k = self.next_k
+        return k, (k * self.period if self.lockstep else self.clock.now())
 
-        def on_command(msg: dict[str, Any]) -> None:
-            if step is not None:
-                step.on_command(msg)
-                return
-            # nav published -> its command here (the chain's second hop ends)
-            arrivals.append(time.monotonic() - msg["t_nav_pub"])
-            with lock:  # frames leave in the core's order: taken and sent under one lock
-                scheduled(msg["t"])
-                frames, applied = apply(clock.now(), msg)
-                st["next_k"] = msg["k"] + 1
-                node.state = drv.state_name
-                send(frames, msg["t_nav_pub"])
-            node.publish("applied", applied)
+    # -- the bus ----------------------------------------------------------------------------
+    def send(self, frames: list, t_nav_pub: float | None = None) -> None:
+        """The frames on the bus (and in the capture), heartbeat last: in lockstep it tells
+        the devices the step is complete."""
+        assert self.bus is not None
+        first = True
+        for fr in sorted(frames, key=lambda f: f.kind == "heartbeat"):
+            self.bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
+            if first and t_nav_pub is not None:
+                # end-to-end: plant state published -> first frame of its command on the bus
+                self.latencies.add(time.monotonic() - t_nav_pub)
+                first = False
+            if self.capture:
+                self.capture.write_sent(fr.arbitration_id, fr.data, fr.is_extended_id)
 
-        def receive() -> None:
-            """Wall clock: the devices' status frames as they come, feedback at 50 Hz."""
-            while not node.stop.is_set():
-                f = bus.recv(0.05)
-                if f is None:
-                    continue
-                if capture:
-                    capture.write(f, rx=True)
-                with lock:
-                    now = clock.now()
-                    drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
-                    fb = None
-                    if now - st["last_fb"] >= FEEDBACK_PERIOD:
-                        st["last_fb"] = now
-                        fb = drv.feedback(now).as_message(now)
-                if fb is not None:
-                    node.publish("feedback", fb)
+    def apply(self, now: float, msg: dict[str, Any]) -> tuple[list, dict[str, Any]]:
+        """The command through the driver core: its frames, and the ``applied`` message
+        (published after the frames are on the bus: the bus is the critical path)."""
+        drv = self.drv
+        res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"])
+        applied = {"k": msg["k"], "t": now, "n": res.n, "delta_s": res.delta_s,
+                   "delta_r": res.delta_r, "lim_n": int(res.flags_n), "lim_s": int(res.flags_s),
+                   "lim_r": int(res.flags_r), "accepted": res.accepted, "state": drv.state_name}
+        return drv.poll(now), applied
 
-        def collect_status(t_end_step: float) -> bool:
-            """Lockstep: read the devices' status frames of the step on the stepping thread
-            (no hand-off to a receiver thread: a step is one chain of wake-ups shorter) until
-            every device is heard from or ``STATUS_WAIT`` has passed. Frames that arrive
-            between steps wait in the socket and count for the next step."""
-            seen: set[int] = set()
-            end = time.monotonic() + STATUS_WAIT
-            while not node.stop.is_set():
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                f = bus.recv(min(left, 0.05))
-                if f is None:
-                    continue
-                if capture:
-                    capture.write(f, rx=True)
-                with lock:
-                    ev = drv.receive(t_end_step, f.arbitration_id, f.data, f.is_extended_id)
-                if ev.heard is not None:
-                    seen.add(ev.heard)
-                    if seen >= status_ids:
-                        return True
-            return False
+    def collect_status(self, t_end_step: float) -> bool:
+        """Lockstep: read the devices' status frames of the step on the stepping thread
+        (no hand-off to a receiver thread: a step is one chain of wake-ups shorter) until
+        every device is heard from or ``STATUS_WAIT`` has passed. Frames that arrive
+        between steps wait in the socket and count for the next step."""
+        assert self.bus is not None
+        seen: set[int] = set()
+        end = time.monotonic() + STATUS_WAIT
+        while not self.node.stop.is_set():
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            f = self.bus.recv(min(left, 0.05))
+            if f is None:
+                continue
+            if self.capture:
+                self.capture.write(f, rx=True)
+            with self.lock:
+                ev = self.drv.receive(t_end_step, f.arbitration_id, f.data, f.is_extended_id)
+            if ev.heard is not None:
+                seen.add(ev.heard)
+                if seen >= STATUS_IDS:
+                    return True
+        return False
 
-        step = _Lockstep(node, threading.Condition(lock), st, drv, apply, send, collect_status,
-                         scn.controller.period, scheduled) if lockstep else None
-        node.subscribe("controller", "command", on_command)
-        if step is not None:
-            node.subscribe("plant", "clock", step.on_clock)
-        rx = None
-        if not lockstep:
-            rx = threading.Thread(target=receive, name="driver-rx", daemon=True)
-            rx.start()
+    def receive(self) -> None:
+        """Wall clock (a thread): the devices' status frames as they come, feedback at 50 Hz."""
+        assert self.bus is not None
+        while not self.node.stop.is_set():
+            f = self.bus.recv(0.05)
+            if f is None:
+                continue
+            if self.capture:
+                self.capture.write(f, rx=True)
+            with self.lock:
+                now = self.clock.now()
+                self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
+                fb = None
+                if now - self.last_fb >= FEEDBACK_PERIOD:
+                    self.last_fb = now
+                    fb = self.drv.feedback(now).as_message(now)
+            if fb is not None:
+                self.node.publish("feedback", fb)
 
-        def diag(final: bool = False) -> None:
-            with lock:
-                node.counters.update(drv.counters)
-                node.stats.update({f"bus.{k}": v for k, v in bus.stats().items()})
-                node.stats.update(_percentiles("latency_nav_to_can_s", latencies))
-                node.stats.update(_percentiles("latency_nav_to_driver_s", arrivals))
-                node.state = drv.state_name
-            node.publish_diag(clock.now(), run_dir if final else None)
+    # -- the lifecycle ------------------------------------------------------------------------
+    def activate(self) -> None:
+        node = self.node
+        if self.lockstep:
+            self.stepper = Lockstep(self, threading.Condition(self.lock))
+        node.subscribe("controller", "command", self.on_command)
+        if self.stepper is not None:
+            node.subscribe("plant", "clock", self.stepper.on_clock)
+        else:
+            self._rx = threading.Thread(target=self.receive, name="driver-rx", daemon=True)
+            self._rx.start()
+        node.state = self.drv.state_name
 
-        node.state = drv.state_name
-        next_diag = time.monotonic()
-        t_end = None if duration is None else time.monotonic() + duration
-        try:
-            while not node.stop.is_set():
-                if t_end is not None and time.monotonic() >= t_end:
-                    break
-                if step is not None:
-                    step.run_once()
-                else:
-                    now = clock.now()
-                    with lock:
-                        frames = drv.poll(now)
-                        deadline = drv.next_deadline()
-                        node.state = drv.state_name
-                        send(frames)  # under the lock, as on_command's: no reordering
-                    clock.sleep_until(min(deadline, now + 0.01), node.stop)
-                if time.monotonic() >= next_diag:
-                    diag()
-                    next_diag = time.monotonic() + 1.0
-        finally:
-            node.stop.set()
-            if rx is not None:
-                rx.join(timeout=1.0)
-            try:
-                diag(final=True)  # the final counters, also to <run_dir>/driver-diag.json
-            except Exception:
-                pass
-            params.close()
-            if capture:
-                capture.close()
-            if run_dir:
-                (run_dir / "driver-counters.json").write_text(json.dumps(
-                    {"counters": drv.counters, "bus": bus.stats(),
-                     "jitter": drv.jitter_stats.as_dict() if hasattr(drv.jitter_stats, "as_dict")
-                     else {}, **_percentiles("latency_nav_to_can_s", latencies)},
+    def on_command(self, msg: dict[str, Any]) -> None:
+        if self.stepper is not None:
+            self.stepper.on_command(msg)
+            return
+        # nav published -> its command here (the chain's second hop ends)
+        self.arrivals.add(time.monotonic() - msg["t_nav_pub"])
+        with self.lock:  # frames leave in the core's order: taken and sent under one lock
+            self.apply_scheduled(msg["t"])
+            frames, applied = self.apply(self.clock.now(), msg)
+            self.next_k = msg["k"] + 1
+            self.node.state = self.drv.state_name
+            self.send(frames, msg["t_nav_pub"])
+        self.node.publish("applied", applied)
+
+    def spin_once(self) -> bool:
+        if self.stepper is not None:
+            self.stepper.run_once()
+            return True
+        now = self.clock.now()
+        with self.lock:
+            frames = self.drv.poll(now)
+            deadline = self.drv.next_deadline()
+            self.node.state = self.drv.state_name
+            self.send(frames)  # under the lock, as on_command's: no reordering
+        self.clock.sleep_until(min(deadline, now + 0.01), self.node.stop)
+        return True
+
+    def deactivate(self) -> None:
+        if self._rx is not None:
+            self._rx.join(timeout=1.0)
+
+    def update_diag(self) -> None:
+        assert self.bus is not None
+        with self.lock:
+            self.node.counters.update(self.drv.counters)
+            self.node.stats.update({f"bus.{k}": v for k, v in self.bus.stats().items()})
+            self.node.stats.update(self.latencies.percentiles("latency_nav_to_can_s"))
+            self.node.stats.update(self.arrivals.percentiles("latency_nav_to_driver_s"))
+            self.node.state = self.drv.state_name
+
+    def cleanup(self) -> None:
+        if self.capture:
+            self.capture.close()
+        if self.bus is not None:
+            if self.run_dir:
+                drv = self.drv
+                jitter = drv.jitter_stats.as_dict() if hasattr(drv.jitter_stats, "as_dict") \
+                    else {}
+                (self.run_dir / "driver-counters.json").write_text(json.dumps(
+                    {"counters": drv.counters, "bus": self.bus.stats(), "jitter": jitter,
+                     **self.latencies.percentiles("latency_nav_to_can_s")},
                     indent=2, default=float) + "\n")
-    return 0
+            self.bus.close()
 
 
-class _Lockstep:
+class StepHost(Protocol):
+    """What :class:`Lockstep` needs of its node (a :class:`DriverNode`, or a test's stand-in)."""
+
+    node: Any
+    drv: ActuatorDriver
+    period: float
+    next_k: int
+    apply: Callable[[float, dict[str, Any]], tuple[list, dict[str, Any]]]
+    send: Callable[..., None]
+    collect_status: Callable[[float], bool]
+    apply_scheduled: Callable[[float], None]
+
+
+class Lockstep:
     """Lockstep stepping of the driver, on one thread. A step starts with its command (which
     carries k and t: no need to wait for the clock) or, when the controller is silent, with
     the clock tick plus ``COMMAND_WAIT`` (the watchdog then runs on simulated time); the
@@ -231,12 +250,9 @@ class _Lockstep:
     (Starting the step on the Zenoh thread that delivers the command, to save that hand-off,
     was measured: no difference in the real-time factor within the run-to-run spread.)"""
 
-    def __init__(self, node: Node, cv: threading.Condition, st: dict, drv: ActuatorDriver,
-                 apply: Any, send: Any, collect_status: Any, period: float,
-                 scheduled: Any) -> None:
-        self.node, self.cv, self.st, self.drv = node, cv, st, drv
-        self.apply, self.send, self.collect_status = apply, send, collect_status
-        self.period, self.scheduled = period, scheduled
+    def __init__(self, host: StepHost, cv: threading.Condition,
+                 command_wait: float = COMMAND_WAIT) -> None:
+        self.host, self.cv, self.command_wait = host, cv, command_wait
         self.cmd: dict[int, dict[str, Any]] = {}  # commands not yet stepped, by k
         self.tick: dict[str, Any] | None = None
         self.done_k = -1  # the last step started
@@ -249,7 +265,7 @@ class _Lockstep:
     def on_command(self, msg: dict[str, Any]) -> None:
         with self.cv:
             if msg["k"] <= self.done_k:
-                self.node.count("lockstep.late_commands")  # its step ran without it
+                self.host.node.count("lockstep.late_commands")  # its step ran without it
                 return
             self.cmd[msg["k"]] = msg
             self.cv.notify_all()
@@ -258,23 +274,25 @@ class _Lockstep:
                ) -> tuple[list, dict[str, Any] | None, bool]:
         """Step k's scheduled changes, then its command (or none: the watchdog runs) through
         the driver core: its frames, its ``applied`` message and whether it is the last."""
+        host = self.host
         for old in [j for j in self.cmd if j < k]:
             self.cmd.pop(old)
-        self.scheduled(t)
-        frames, applied = (self.drv.poll(t), None) if msg is None else self.apply(t, msg)
-        self.st["next_k"] = k + 1
+        host.apply_scheduled(t)
+        frames, applied = (host.drv.poll(t), None) if msg is None else host.apply(t, msg)
+        host.next_k = k + 1
         self.done_k = k
         tick = self.tick
         return frames, applied, tick is not None and tick["k"] == k and bool(tick["stop"])
 
-    def run_once(self) -> None:
-        """Wait for the next step (up to 0.1 s) and run it."""
-        node, cv = self.node, self.cv
+    def run_once(self, wait: float = 0.1) -> None:
+        """Wait for the next step (up to ``wait`` s) and run it."""
+        host, cv = self.host, self.cv
+        node = host.node
         with cv:
             due = lambda: (node.stop.is_set()  # noqa: E731
                            or any(j > self.done_k for j in self.cmd)
                            or (self.tick is not None and self.tick["k"] > self.done_k))
-            cv.wait_for(due, timeout=0.1)
+            cv.wait_for(due, timeout=wait)
             ready = [j for j in self.cmd if j > self.done_k]
             tick = self.tick
             if ready:
@@ -282,21 +300,26 @@ class _Lockstep:
                 t, msg = self.cmd[k]["t"], self.cmd.pop(k)
             elif tick is not None and tick["k"] > self.done_k:
                 k, t = tick["k"], tick["t"]
-                cv.wait_for(lambda: node.stop.is_set() or k in self.cmd, timeout=COMMAND_WAIT)
+                cv.wait_for(lambda: node.stop.is_set() or k in self.cmd,
+                            timeout=self.command_wait)
                 msg = self.cmd.pop(k, None)
                 if msg is None:
                     node.count("lockstep.command_timeouts")
             else:
                 return
             frames, applied, stop = self._start(k, t, msg)
-        self.send(frames)
+        host.send(frames)
         if applied is not None:
             node.publish("applied", applied)
         if stop:
             return
-        if not self.collect_status(t + self.period):
+        if not host.collect_status(t + host.period):
             node.count("lockstep.status_timeouts")
         with cv:
-            fb = self.drv.feedback(t + self.period).as_message(t + self.period, k=k)
-            node.state = self.drv.state_name
+            fb = host.drv.feedback(t + host.period).as_message(t + host.period, k=k)
+            node.state = host.drv.state_name
         node.publish("feedback", fb)
+
+
+def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
+    return DriverNode(scn, run_dir, duration).run()

@@ -1,7 +1,7 @@
 """``hil status``: who is up on a running rig and how its topics are doing (the rig's
 ``ros2 node list`` + ``ros2 topic hz``).
 
-It joins the rig as a connect-only Zenoh peer (``Node("status", rig, listen=False)``: no port of
+It joins the rig as a connect-only Zenoh peer (``Participant("status", rig, listen=False)``: no port of
 its own, no liveliness token, multicast scouting off like every rig session) on the endpoints
 of the scenario's ``[rig]`` section, and for ``--duration`` seconds watches
 
@@ -230,9 +230,9 @@ def collect(rig: Any, duration: float = 2.0, handle_signals: bool = False) -> di
     """Open a connect-only session, watch for ``duration`` s, return the snapshot (the JSON
     of ``hil status --json``). ``handle_signals``: SIGTERM/SIGINT end the window early."""
     from hil.runtime import install_stop_handlers
-    from hil.transport.participant import Node
+    from hil.transport.participant import Participant
 
-    with Node("status", connect_only(rig), listen=False) as node:
+    with Participant("status", connect_only(rig), listen=False) as node:
         if handle_signals:
             install_stop_handlers(node.stop)
         mon = Monitor(node.session, rig.vehicle, duration)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
 import signal
 import subprocess
 import sys
@@ -27,10 +28,10 @@ from hil.results.rundir import final_diag_path, write_scenario, write_summary, w
 from hil.rig.recorder import McapRecorder
 from hil.runtime import install_stop_handlers
 from hil.transport.messages import TopicDecoder
-from hil.transport.participant import Node
+from hil.transport.participant import Participant
 from hil.transport.topics import TOPICS, alive_key, topic
 
-__all__ = ["launch", "LaunchResult", "NODE_ORDER"]
+__all__ = ["launch", "Supervisor", "LaunchResult", "NODE_ORDER"]
 
 NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
 # A node hangs when its output topic goes silent while its input still flows (a node whose
@@ -86,33 +87,45 @@ FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
            start_timeout: float = 30.0) -> LaunchResult:
-    rig = scn.rig
-    run_dir.mkdir(parents=True, exist_ok=True)
-    for name in NODE_ORDER:  # a reused directory: only this run's final diags count
-        final_diag_path(run_dir, name).unlink(missing_ok=True)
-    scen_file = write_scenario(run_dir, scn.raw)
-    rec = McapRecorder(run_dir / "run.mcap")
-    col = _Collector()
-    dec = TopicDecoder()
-    by_key = {t.key(rig.vehicle): t for t in TOPICS}
-    reports = {n: NodeReport(n) for n in NODE_ORDER}
-    t_launch = time.monotonic()
-    lock = threading.Lock()
-    lively: dict[str, bool] = {}
-    procs: dict[str, subprocess.Popen] = {}
+    """Run the scenario on the four-process rig (``hil launch``): see :class:`Supervisor`."""
+    return Supervisor(scn, run_dir, progress, hang_timeout, start_timeout).run()
 
-    def on_sample(sample: Any) -> None:
+
+class Supervisor:
+    """Owns a rig run: start order, recording, failure detection (exit, liveliness, hang),
+    the end of the run and the teardown, then the summary. One instance, one run."""
+
+    def __init__(self, scn: Any, run_dir: Path, progress: bool = True,
+                 hang_timeout: float | None = None, start_timeout: float = 30.0) -> None:
+        self.scn, self.rig, self.run_dir = scn, scn.rig, Path(run_dir)
+        self.progress, self.hang_timeout, self.start_timeout = progress, hang_timeout, \
+            start_timeout
+        self.col = _Collector()
+        self.dec = TopicDecoder()
+        self.by_key = {t.key(self.rig.vehicle): t for t in TOPICS}
+        self.reports = {n: NodeReport(n) for n in NODE_ORDER}
+        self.lock = threading.Lock()
+        self.lively: dict[str, bool] = {}
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.finished = threading.Event()
+        self.to_disk: queue.SimpleQueue = queue.SimpleQueue()
+        self.t_launch = time.monotonic()
+        self.rec: McapRecorder | None = None
+
+    # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
+    def on_sample(self, sample: Any) -> None:
         key = str(sample.key_expr)
-        t = by_key.get(key)
+        t = self.by_key.get(key)
         now = time.monotonic()
         if t is None:
             return
         label = f"{t.node}/{t.name}"
-        msg = dec(label, t.message, sample.payload.to_bytes())
+        msg = self.dec(label, t.message, sample.payload.to_bytes())
         if msg is None:
             return
-        to_disk.put((key, t.message, msg, time.time_ns()))  # JSON + MCAP off this thread
-        with lock:
+        self.to_disk.put((key, t.message, msg, time.time_ns()))  # JSON + MCAP off this thread
+        col = self.col
+        with self.lock:
             col.last_seen[label] = now
             if t.message == "truth":
                 col.truth[msg["k"]] = msg
@@ -131,146 +144,169 @@ def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float |
             elif t.message == "clock" and msg["stop"]:
                 col.clock_stop = True
 
-    import queue
-
-    to_disk: queue.SimpleQueue = queue.SimpleQueue()
-
-    def write_disk() -> None:
-        """Encode and write the recording on its own thread: the Zenoh callback only decodes
-        (for supervision) and queues, so publishers are never held up by the recorder."""
-        while True:
-            item = to_disk.get()
-            if item is None:
-                return
-            rec.write(*item)
-
-    writer = threading.Thread(target=write_disk, name="mcap-writer", daemon=True)
-    writer.start()
-
-    def on_alive(sample: Any) -> None:
+    def on_alive(self, sample: Any) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         put = str(sample.kind).endswith("PUT")
-        with lock:
-            was = lively.get(name)
-            lively[name] = put
-            r = reports.get(name)
-            ending = finished.is_set() or col.clock_stop
+        with self.lock:
+            was = self.lively.get(name)
+            self.lively[name] = put
+            r = self.reports.get(name)
+            ending = self.finished.is_set() or self.col.clock_stop
             if r is not None and was and not put and not r.failed and not ending:
-                _fail(r, "liveliness lost", t_launch)
+                self._fail(r, "liveliness lost")
 
-    finished = threading.Event()
+    def _write_disk(self) -> None:
+        """Encode and write the recording on its own thread: the Zenoh callback only decodes
+        (for supervision) and queues, so publishers are never held up by the recorder."""
+        assert self.rec is not None
+        while True:
+            item = self.to_disk.get()
+            if item is None:
+                return
+            self.rec.write(*item)
 
-    def _limit(label: str) -> float:
-        if hang_timeout is not None:
-            return hang_timeout
+    def _fail(self, r: NodeReport, why: str) -> None:
+        r.failed, r.t_failed, r.t_failed_unix = why, time.monotonic() - self.t_launch, \
+            time.time()
+
+    def _limit(self, label: str) -> float:
+        if self.hang_timeout is not None:
+            return self.hang_timeout
         return max(1.0, HANG_PERIODS / topic(*label.split("/")).rate_hz)
 
-    interrupted = False
-    with Node("launcher", rig, listen=False) as node:
-        install_stop_handlers(node.stop)
-        subs = [node.session.declare_subscriber(f"hil/{rig.vehicle}/**", on_sample),
-                node.session.liveliness().declare_subscriber(alive_key(rig.vehicle, "*"),
-                                                             on_alive, history=True)]
-        can_stop = threading.Event()
-        can_thread = threading.Thread(target=_record_can, args=(rig, rec, can_stop),
-                                      daemon=True)
-        can_thread.start()
+    # -- the run ------------------------------------------------------------------------------
+    def run(self) -> LaunchResult:
+        rig, run_dir = self.rig, self.run_dir
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for name in NODE_ORDER:  # a reused directory: only this run's final diags count
+            final_diag_path(run_dir, name).unlink(missing_ok=True)
+        scen_file = write_scenario(run_dir, self.scn.raw)
+        self.rec = McapRecorder(run_dir / "run.mcap")
+        writer = threading.Thread(target=self._write_disk, name="mcap-writer", daemon=True)
+        writer.start()
+        self.t_launch = time.monotonic()
+        interrupted = False
+        with Participant("launcher", rig, listen=False) as node:
+            install_stop_handlers(node.stop)
+            subs = [node.session.declare_subscriber(f"hil/{rig.vehicle}/**", self.on_sample),
+                    node.session.liveliness().declare_subscriber(
+                        alive_key(rig.vehicle, "*"), self.on_alive, history=True)]
+            can_stop = threading.Event()
+            can_thread = threading.Thread(target=_record_can, args=(rig, self.rec, can_stop),
+                                          daemon=True)
+            can_thread.start()
+            try:
+                self._start_nodes(scen_file)
+                self._supervise(node.stop)
+            finally:
+                interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
+                self.finished.set()
+                _stop_all(self.procs)
+                for name, p in self.procs.items():
+                    if self.reports[name].returncode is None:
+                        self.reports[name].returncode = p.returncode
+                pr = self.reports["plant"]
+                if pr.returncode == 0 and pr.failed == "liveliness lost":
+                    pr.failed, pr.t_failed = "", None  # its token went with a clean end of run
+                can_stop.set()
+                can_thread.join(timeout=2.0)
+                for s in subs:
+                    try:
+                        s.undeclare()
+                    except Exception:
+                        pass
+                if self.progress:
+                    sys.stderr.write("\n")
+        self.to_disk.put(None)
+        writer.join(timeout=30.0)
+        self.rec.close()
+        for name in NODE_ORDER:  # a node's last counters, written as it stopped, over its diag
+            try:
+                self.col.diag[name] = json.loads(final_diag_path(run_dir, name).read_text())
+            except (OSError, ValueError):
+                pass
+        summary = _summary(self.scn, self.col, self.dec, self.reports,
+                           time.monotonic() - self.t_launch, run_dir)
+        summary["interrupted"] = interrupted
+        write_summary(run_dir, summary)
+        return LaunchResult(run_dir, summary, self.reports)
+
+    def _start_nodes(self, scen_file: Path) -> None:
+        """Each node as ``python -m hil.cli node NAME``, in NODE_ORDER (the plant, last,
+        waits for the others and for the recorder)."""
         env = dict(os.environ, PYTHONUNBUFFERED="1")
-        try:
-            for name in NODE_ORDER:
-                log = open(run_dir / f"{name}.log", "wb")
-                procs[name] = subprocess.Popen(
-                    [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
-                     "--run-dir", str(run_dir)] + (["--wait-recorder"] if name == "plant" else []),
-                    stdout=log, stderr=subprocess.STDOUT, env=env,
-                    start_new_session=True)
-                log.close()
-                reports[name].pid = procs[name].pid
-            (run_dir / "pids.json").write_text(json.dumps({n: p.pid for n, p in procs.items()}))
-            last_line = 0.0
-            t_first_failure = None
-            started = False
-            while not node.stop.is_set():
-                now = time.monotonic()
-                for name, p in procs.items():
-                    rc = p.poll()
-                    r = reports[name]
-                    if rc is not None and r.returncode is None:
-                        r.returncode = rc
-                        if not (name == "plant" and rc == 0) and not finished.is_set() \
-                                and not r.failed:
-                            _fail(r, f"killed by signal {-rc}" if rc < 0 else f"exited {rc}",
-                                  t_launch)
-                with lock:
-                    seen = dict(col.last_seen)
-                    if col.truth:
-                        started = True
-                    done = col.clock_stop
-                if started and not done:
-                    for name, (out_t, in_t) in HANG_RULES.items():
-                        r = reports[name]
-                        last = seen.get(out_t)
-                        fed = in_t is None or (in_t in seen and now - seen[in_t] < _limit(in_t))
-                        if last is not None and now - last > _limit(out_t) and fed \
-                                and not r.failed and procs[name].poll() is None:
-                            _fail(r, "hung", t_launch)
-                if reports["plant"].returncode == 0 or done:
-                    if reports["plant"].returncode is None:
-                        try:
-                            procs["plant"].wait(timeout=5.0)
-                            reports["plant"].returncode = procs["plant"].returncode
-                        except subprocess.TimeoutExpired:
-                            pass
-                    break
-                if not started and now - t_launch > start_timeout:
-                    for r in reports.values():
-                        if not r.failed and not lively.get(r.name):
-                            _fail(r, "did not start", t_launch)
-                    break
-                if any(r.failed for r in reports.values()):
-                    if t_first_failure is None:
-                        t_first_failure = now
-                    elif now - t_first_failure > FAILURE_GRACE:
-                        break
-                if progress and now - last_line > 0.5:
-                    last_line = now
-                    _progress(col, lock, now - t_launch, reports)
-                time.sleep(0.05)
-        finally:
-            interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
-            finished.set()
-            _stop_all(procs)
-            for name, p in procs.items():
-                if reports[name].returncode is None:
-                    reports[name].returncode = p.returncode
-            pr = reports["plant"]
-            if pr.returncode == 0 and pr.failed == "liveliness lost":
-                pr.failed, pr.t_failed = "", None  # its token went with a clean end of run
-            can_stop.set()
-            can_thread.join(timeout=2.0)
-            for s in subs:
-                try:
-                    s.undeclare()
-                except Exception:
-                    pass
-            if progress:
-                sys.stderr.write("\n")
-    to_disk.put(None)
-    writer.join(timeout=30.0)
-    rec.close()
-    for name in NODE_ORDER:  # a node's last counters, written as it stopped, over its last diag
-        try:
-            col.diag[name] = json.loads(final_diag_path(run_dir, name).read_text())
-        except (OSError, ValueError):
-            pass
-    summary = _summary(scn, col, dec, reports, time.monotonic() - t_launch, run_dir)
-    summary["interrupted"] = interrupted
-    write_summary(run_dir, summary)
-    return LaunchResult(run_dir, summary, reports)
+        for name in NODE_ORDER:
+            log = open(self.run_dir / f"{name}.log", "wb")
+            self.procs[name] = subprocess.Popen(
+                [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
+                 "--run-dir", str(self.run_dir)] + (["--wait-recorder"] if name == "plant"
+                                                    else []),
+                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            log.close()
+            self.reports[name].pid = self.procs[name].pid
+        (self.run_dir / "pids.json").write_text(json.dumps(
+            {n: p.pid for n, p in self.procs.items()}))
 
+    def _supervise(self, stop: threading.Event) -> None:
+        """Until the end of the scenario, a signal, a start-up timeout or FAILURE_GRACE after
+        the first failure: exits, hangs, progress."""
+        reports, procs, col = self.reports, self.procs, self.col
+        last_line = 0.0
+        t_first_failure = None
+        started = False
+        while not stop.is_set():
+            now = time.monotonic()
+            self._poll_exits()
+            with self.lock:
+                seen = dict(col.last_seen)
+                if col.truth:
+                    started = True
+                done = col.clock_stop
+            if started and not done:
+                self._check_hangs(now, seen)
+            if reports["plant"].returncode == 0 or done:
+                if reports["plant"].returncode is None:
+                    try:
+                        procs["plant"].wait(timeout=5.0)
+                        reports["plant"].returncode = procs["plant"].returncode
+                    except subprocess.TimeoutExpired:
+                        pass
+                return
+            if not started and now - self.t_launch > self.start_timeout:
+                for r in reports.values():
+                    if not r.failed and not self.lively.get(r.name):
+                        self._fail(r, "did not start")
+                return
+            if any(r.failed for r in reports.values()):
+                if t_first_failure is None:
+                    t_first_failure = now
+                elif now - t_first_failure > FAILURE_GRACE:
+                    return
+            if self.progress and now - last_line > 0.5:
+                last_line = now
+                _progress(col, self.lock, now - self.t_launch, reports)
+            stop.wait(0.05)
 
-def _fail(r: NodeReport, why: str, t_launch: float) -> None:
-    r.failed, r.t_failed, r.t_failed_unix = why, time.monotonic() - t_launch, time.time()
+    def _poll_exits(self) -> None:
+        for name, p in self.procs.items():
+            rc = p.poll()
+            r = self.reports[name]
+            if rc is not None and r.returncode is None:
+                r.returncode = rc
+                if not (name == "plant" and rc == 0) and not self.finished.is_set() \
+                        and not r.failed:
+                    self._fail(r, f"killed by signal {-rc}" if rc < 0 else f"exited {rc}")
+
+    def _check_hangs(self, now: float, seen: dict[str, float]) -> None:
+        """A node hangs when its output topic is silent for HANG_PERIODS of its periods
+        while its input still flows (HANG_RULES)."""
+        for name, (out_t, in_t) in HANG_RULES.items():
+            r = self.reports[name]
+            last = seen.get(out_t)
+            fed = in_t is None or (in_t in seen and now - seen[in_t] < self._limit(in_t))
+            if last is not None and now - last > self._limit(out_t) and fed \
+                    and not r.failed and self.procs[name].poll() is None:
+                self._fail(r, "hung")
 
 
 def _record_can(rig: Any, rec: McapRecorder, stop: threading.Event) -> None:

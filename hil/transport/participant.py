@@ -1,26 +1,26 @@
-"""The thin shell every rig process shares: a Zenoh session, a liveliness token, decoded and
-counted subscriptions, publishers, a stop flag set by SIGTERM/SIGINT, periodic diagnostics.
+"""A rig process's Zenoh side: one session, a liveliness token, decoded and counted
+subscriptions, publishers, counters and stats for the diag message, a stop flag.
 
-The shell reads the clock (``RigClock``); the pure cores it drives never do.
+Every rig node (``hil.rig.node.RigNode``), the launcher, ``hil status`` and the parameter client
+join the rig through a :class:`Participant`.
 """
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 import traceback
-from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-from hil.results.rundir import final_diag_path
-from hil.scenario.rig import RigConfig
-from hil.transport.messages import MESSAGES, TopicDecoder, encode, json_safe
+from hil.transport.messages import MESSAGES, TopicDecoder, encode
 from hil.transport.session import open_session
 from hil.transport.topics import NODES, alive_key, topic
 
+if TYPE_CHECKING:
+    from hil.scenario.rig import RigConfig
 
-class Node:
+
+class Participant:
     """One rig process's Zenoh side. Use as a context manager (a session left open hangs exit)."""
 
     def __init__(self, name: str, rig: RigConfig, listen: bool = True):
@@ -56,7 +56,7 @@ class Node:
             if name in NODES else None
 
     # -- context -------------------------------------------------------------------------
-    def __enter__(self) -> "Node":
+    def __enter__(self) -> "Participant":
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -94,23 +94,15 @@ class Node:
         t = topic(self.name, name)
         self.publisher(self.name, name).put(encode(t.message, values, **kw))
 
-    def publish_diag(self, t: float, final_to: Path | None = None) -> None:
-        """Publish counters and stats; ``final_to`` (the run directory, at the end of the run)
-        also writes them to ``<node>-diag.json`` there: a put just before the session closes
-        may never leave, and a lockstep lap can be shorter than the 1 s diag period."""
+    def diag_message(self, t: float) -> dict[str, Any]:
+        """The ``diag`` message of this participant now: state, counters (its own and the
+        decoder's drops), stats."""
         with self._lock:
             counters = {**self.counters, **self.decoder.counters()}
             stats = dict(self.stats)
-        msg = {"t": t, "node": self.name, "state": self.state,
-               "counters": {k: float(v) for k, v in counters.items()},
-               "stats": {k: float(v) for k, v in stats.items()}}
-        if final_to is not None:  # the file first: it is the record that cannot be lost
-            try:
-                final_diag_path(final_to, self.name).write_text(
-                    json.dumps(json_safe(msg), indent=1) + "\n")
-            except OSError:  # a full disk must not fail the node's shutdown
-                msg["counters"]["diag.write_errors"] = 1.0
-        self.publish("diag", msg)
+        return {"t": t, "node": self.name, "state": self.state,
+                "counters": {k: float(v) for k, v in counters.items()},
+                "stats": {k: float(v) for k, v in stats.items()}}
 
     def wait_matching(self, node: str, name: str, timeout: float) -> bool:
         """Wait until someone subscribes to our topic (early puts are lost otherwise)."""

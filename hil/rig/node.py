@@ -1,0 +1,163 @@
+"""The lifecycle every rig process shares, written once.
+
+A node is a :class:`RigNode` subclass that holds its own state in attributes and defines its
+step and input handlers; the base owns the rest (after ROS 2's managed nodes):
+
+``configure``  the node's cores and buses, before any session opens (a bad config fails here);
+``activate``   the Zenoh participant is open, the parameter service answers: subscribe, wait for
+               the peers; a non-None return ends the run with that exit code;
+``spin_once``  one pass of the main loop (it waits for its own events, briefly); False ends it;
+``deactivate`` the loop has ended (scenario over, ``--duration``, SIGTERM/SIGINT, an error):
+               stop the node's threads;
+``cleanup``    after the final diagnostics and the session's close: buses, files.
+
+Between them the base runs the Zenoh participant (liveliness token, decoded subscriptions),
+the parameter server and the scenario's scheduled sets, the 1 s diagnostics, the duration
+limit and the stop signals, and writes the final counters to ``<run_dir>/<node>-diag.json``
+— on every way out, a failure included (``try``/``finally``).
+"""
+
+from __future__ import annotations
+
+import abc
+import json
+import time
+from pathlib import Path
+from typing import Any, ClassVar
+
+from hil.params.declarations import ParamTable
+from hil.params.service import ParamServer, ScheduledSets
+from hil.results.rundir import final_diag_path
+from hil.runtime import RigClock, install_stop_handlers
+from hil.transport.messages import json_safe
+from hil.transport.participant import Participant
+
+__all__ = ["RigNode", "DIAG_PERIOD"]
+
+DIAG_PERIOD = 1.0  # s of wall time between two diag messages
+
+
+class RigNode(abc.ABC):
+    """One rig process. Subclasses set ``name`` and define the hooks; :meth:`run` is the
+    process (``hil node NAME``)."""
+
+    name: ClassVar[str]
+    diag_period: ClassVar[float | None] = DIAG_PERIOD  # None: the node publishes its own
+
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
+        self.scn = scn
+        self.rig = scn.rig
+        self.run_dir = Path(run_dir) if run_dir else None
+        self.duration = duration  # s of wall time, None: until the scenario's end or a signal
+        self.lockstep = self.rig.clock == "lockstep"
+        self.period = scn.controller.period  # s, the control step L
+        self.clock = RigClock(self.rig.time_scale)
+        self.schedule = ScheduledSets(scn, self.name)
+        self.node: Participant  # set by run(), while the session is open
+        self.params: ParamServer
+
+    # -- the hooks ----------------------------------------------------------------------
+    def configure(self) -> None:
+        """Before the session opens (cores, buses)."""
+
+    @abc.abstractmethod
+    def param_table(self) -> ParamTable:
+        """The node's live parameters (``hil.params.declarations``)."""
+
+    @property
+    @abc.abstractmethod
+    def param_lock(self) -> Any:
+        """The node's step lock: a parameter set lands between two steps."""
+
+    @abc.abstractmethod
+    def param_where(self) -> tuple[int, float]:
+        """(k, t) of the first step a parameter set made now acts on (called under the lock)."""
+
+    def activate(self) -> int | None:
+        """Subscribe and wait for peers; a return value ends the run with that exit code."""
+        return None
+
+    @abc.abstractmethod
+    def spin_once(self) -> bool:
+        """One pass of the main loop; False when the node's run is complete."""
+
+    def deactivate(self) -> None:
+        """The loop has ended: stop the node's own threads (the session is still open)."""
+
+    def update_diag(self) -> None:
+        """Put the node's counters and stats into ``self.node`` before a diag message."""
+
+    def diag_time(self) -> float:
+        """The ``t`` of a diag message (the node's clock)."""
+        return self.clock.now()
+
+    def cleanup(self) -> None:
+        """After the session closed (also after a failure): close buses and files."""
+
+    # -- helpers for the nodes ------------------------------------------------------------
+    def apply_scheduled(self, t: float) -> None:
+        """The scenario's ``[[schedule]]`` changes due by ``t``, through the parameter server
+        (the same path as a live set)."""
+        for changes in self.schedule.due(t):
+            self.params.apply(changes, "schedule", "schedule")
+
+    def publish_diag(self, final: bool = False) -> None:
+        """Counters and stats on ``<node>/diag``; ``final`` also writes them to
+        ``<run_dir>/<node>-diag.json`` first (a put just before the session closes may never
+        leave, and a lockstep lap can be shorter than the diag period)."""
+        self.update_diag()
+        msg = self.node.diag_message(self.diag_time())
+        if final and self.run_dir is not None:
+            try:
+                final_diag_path(self.run_dir, self.name).write_text(
+                    json.dumps(json_safe(msg), indent=1) + "\n")
+            except OSError:  # a full disk must not fail the node's shutdown
+                msg["counters"]["diag.write_errors"] = 1.0
+        self.node.publish("diag", msg)
+
+    # -- the lifecycle ----------------------------------------------------------------------
+    def run(self) -> int:
+        """The process: configure, activate, spin until done, deactivate, final diag, close."""
+        try:
+            self.configure()
+            with Participant(self.name, self.rig) as node:
+                self.node = node
+                install_stop_handlers(node.stop)
+                self.params = ParamServer(node, self.param_table(), self.param_lock,
+                                          self.param_where)
+                try:
+                    return self._spin()
+                finally:
+                    node.stop.set()
+                    try:
+                        self.deactivate()
+                    finally:
+                        try:
+                            self.publish_diag(final=True)
+                        except Exception:  # a broken session must not hide the first error
+                            pass
+                        self.params.close()
+        finally:
+            self.cleanup()
+
+    def _spin(self) -> int:
+        node = self.node
+        rc = self.activate()
+        if rc is not None:
+            node.state = "fault"
+            return rc
+        if node.state == "init":
+            node.state = "active"
+        t_end = None if self.duration is None else time.monotonic() + self.duration
+        next_diag = time.monotonic()
+        while not node.stop.is_set():
+            if t_end is not None and time.monotonic() >= t_end:
+                break
+            if not self.spin_once():
+                break
+            if self.diag_period is not None and time.monotonic() >= next_diag:
+                self.publish_diag()
+                next_diag = time.monotonic() + self.diag_period
+        return 0
+
+
