@@ -68,6 +68,11 @@ class Status(IntFlag):
     NO_FLIGHT_PATH = 4  # flight-path form fell back to (theta, psi): ground speed too small
 
 
+# m̄ of each channel as a fraction of the vehicle's true inertia (in command units, at the
+# reference speed): the scenario's default inertial gains (docs/controller.md)
+INERTIA_FRACTIONS = {"u": 0.2, "q": 0.3, "r": 0.3}
+
+
 @dataclass(frozen=True)
 class ControllerParams:
     """Everything the step needs besides measurement, reference and memory.
@@ -82,8 +87,8 @@ class ControllerParams:
     m_r: float = 0.25
     window: int = 128
     beta_u: float = 0.7
-    beta_q: float = 0.5
-    beta_r: float = 0.9
+    beta_q: float = 0.0
+    beta_r: float = 0.0
     period: float = 0.1  # s
     k_delta_s: float = -1.0
     k_delta_r: float = -1.0

@@ -21,10 +21,13 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping, Sequence
 
 from controller.gains import Gains
-from drivers.devices import CORRUPT_KINDS, FAULT_PARAMS
+from controller.tde import ATTITUDE_FORMS, INERTIA_FRACTIONS, ControllerParams
+from drivers.devices import CORRUPT_KINDS, FAULT_PARAMS, FaultSpec
 from drivers.devices import DEVICES as _DEVS
 from drivers.devices import FAULT_MODES as _FAULT_MODES
-from drivers.jitter import DISTRIBUTION_PARAMS, DISTRIBUTIONS
+from drivers.driver import DriverConfig
+from drivers.jitter import DISTRIBUTION_PARAMS, DISTRIBUTIONS, JitterConfig
+from drivers.limits import SIGN_POLICIES, ThrusterLimits
 from plant.sensors import SensorConfig
 
 __all__ = ["ParamError", "ParamSpec", "SetResult", "ParamTable", "DECLARATIONS", "EFFECTS",
@@ -129,6 +132,14 @@ def _b(name: str, default: bool, doc: str, key: str, effect: str = "next_step") 
 
 # ----------------------------------------------------------------------------- declarations
 
+# Defaults come from the dataclasses the values end up in (one source for each); the scenario
+# defaults (hil.scenario.loader.DEFAULTS) take theirs from these declarations.
+_CP = ControllerParams()
+_THR = ThrusterLimits()
+_JIT = JitterConfig()
+_DRV = DriverConfig()
+_FAULT = FaultSpec()
+
 _GAIN_DOCS = {  # unit, doc; the defaults are controller.gains.Gains'
     "K_x": ("1/s^2", "along-track position gain (p_cx)"),
     "K_u": ("1/s", "surge speed gain (p_cx)"),
@@ -149,10 +160,11 @@ _LIMITS = (
        0.0, None, lo_open=True),
     _f("ndot_max", "rev/min/s", None, "propeller acceleration limit (default: the vehicle's)",
        "limits.ndot_max", 0.0, None, lo_open=True),
-    _c("sign", ("forbid", "allow", "allow_after_stop"), "forbid",
+    _c("sign", SIGN_POLICIES, _THR.sign,
        "thrust reversal: forbidden, allowed, or allowed after reverse_dwell at zero",
        "limits.sign"),
-    _f("reverse_dwell", "s", 1.0, "time at zero before a reversal (allow_after_stop)",
+    _f("reverse_dwell", "s", _THR.reverse_dwell,
+       "time at zero before a reversal (allow_after_stop)",
        "limits.reverse_dwell", 0.0, None),
     _f("fin_max_deg", "deg", None, "fin angle limit (default: the vehicle's)",
        "limits.fin_max_deg", 0.0, 90.0, lo_open=True),
@@ -163,23 +175,23 @@ _LIMITS = (
 CONTROLLER: tuple[ParamSpec, ...] = (
     *(_f(k, u, getattr(Gains(), k), doc, f"controller.gains.{k}")
       for k, (u, doc) in _GAIN_DOCS.items()),
-    *(_f(f"m_{ax}", unit, None, f"inertial gain m_{ax} (default: {frac} x the true inertia)",
-         f"controller.m_{ax}", 0.0, None, lo_open=True)
-      for ax, unit, frac in (("u", "rpm^2 s^2/m", 0.2), ("q", "rad s^2/rad", 0.3),
-                             ("r", "rad s^2/rad", 0.3))),
-    _f("window", "samples", 128, "moving-window length N of the TDE noise filter",
+    *(_f(f"m_{ax}", unit, None, f"inertial gain m_{ax} (default: {INERTIA_FRACTIONS[ax]} x "
+         "the true inertia)", f"controller.m_{ax}", 0.0, None, lo_open=True)
+      for ax, unit in (("u", "rpm^2 s^2/m"), ("q", "rad s^2/rad"), ("r", "rad s^2/rad"))),
+    _f("window", "samples", _CP.window, "moving-window length N of the TDE noise filter",
        "controller.window", 1, 100_000, type="int"),
-    *(_f(f"beta_{ax}", "", d, f"share of the window average in the filtered TDE ({ax})",
-         f"controller.beta_{ax}", 0.0, 1.0) for ax, d in (("u", 0.7), ("q", 0.0), ("r", 0.0))),
-    _b("anti_windup", True, "feed the applied (limited) command back into the TDE",
+    *(_f(f"beta_{ax}", "", getattr(_CP, f"beta_{ax}"),
+         f"share of the window average in the filtered TDE ({ax})", f"controller.beta_{ax}",
+         0.0, 1.0) for ax in ("u", "q", "r")),
+    _b("anti_windup", _CP.anti_windup, "feed the applied (limited) command back into the TDE",
        "controller.anti_windup"),
-    _f("hold_steps", "steps", 5, "invalid samples held before commanding neutral",
+    _f("hold_steps", "steps", _CP.hold_steps, "invalid samples held before commanding neutral",
        "controller.hold_steps", 1, 10_000, type="int"),
     *_LIMITS,
-    _c("attitude", ("paper", "flight_path"), "flight_path",
+    _c("attitude", ATTITUDE_FORMS, _CP.attitude,
        "error dynamics on (theta, psi) or on the flight-path angles", "controller.attitude",
        effect="read_only"),
-    _f("period", "s", 0.1, "control period L (the rig's clock)", "controller.period",
+    _f("period", "s", _CP.period, "control period L (the rig's clock)", "controller.period",
        effect="read_only"),
 )
 
@@ -191,7 +203,7 @@ def _sensor(name: str, unit: str, doc: str, lo: float | None = 0.0, hi: float | 
 
 PLANT: tuple[ParamSpec, ...] = (
     _f("current_speed", "m/s", 0.1, "water current speed", "current.speed", 0.0, 5.0),
-    _f("current_direction_deg", "deg", 45.0, "direction the current flows toward, from north",
+    _f("current_direction_deg", "deg", 0.0, "direction the current flows toward, from north",
        "current.direction_deg", -360.0, 360.0),
     _f("current_vertical", "m/s", 0.0, "vertical current (down positive)", "current.vertical",
        -1.0, 1.0),
@@ -216,23 +228,23 @@ DRIVER: tuple[ParamSpec, ...] = (
     *(ParamSpec(s.name, s.type, s.unit, s.default, s.doc + ", at the driver (within the "
                 "DBC's ceilings)", s.effect, s.lo, s.hi, s.lo_open, s.hi_open, s.choices,
                 s.scenario_key) for s in _LIMITS),
-    _c("jitter.distribution", _JITTER_DISTS, "none",
+    _c("jitter.distribution", _JITTER_DISTS, _JIT.distribution,
        "command-frame delay distribution (empirical: in the scenario only)",
        "rig.jitter.distribution"),
-    *(_f(f"jitter.{k}", "s", 0.0, doc, f"rig.jitter.{k}", 0.0, 10.0)
+    *(_f(f"jitter.{k}", "s", getattr(_JIT, k), doc, f"rig.jitter.{k}", 0.0, 10.0)
       for k, doc in (("delay", "constant delay"), ("low", "uniform: lower bound"),
                      ("high", "uniform: upper bound"), ("mean", "normal: mean"),
                      ("std", "normal: standard deviation"), ("median", "lognormal: median"))),
-    _f("jitter.sigma", "", 0.0, "lognormal: sigma of log(delay)", "rig.jitter.sigma", 0.0, 10.0),
-    _f("jitter.drop_prob", "", 0.0, "probability a command frame is dropped",
+    _f("jitter.sigma", "", _JIT.sigma, "lognormal: sigma of log(delay)", "rig.jitter.sigma", 0.0, 10.0),
+    _f("jitter.drop_prob", "", _JIT.drop_prob, "probability a command frame is dropped",
        "rig.jitter.drop_prob", 0.0, 1.0),
-    _f("jitter.ge_p_good_to_bad", "", 0.0, "Gilbert-Elliott: P(good -> bad) per frame",
+    _f("jitter.ge_p_good_to_bad", "", _JIT.ge_p_good_to_bad, "Gilbert-Elliott: P(good -> bad) per frame",
        "rig.jitter.ge_p_good_to_bad", 0.0, 1.0),
-    _f("jitter.ge_p_bad_to_good", "", 1.0, "Gilbert-Elliott: P(bad -> good) per frame",
+    _f("jitter.ge_p_bad_to_good", "", _JIT.ge_p_bad_to_good, "Gilbert-Elliott: P(bad -> good) per frame",
        "rig.jitter.ge_p_bad_to_good", 0.0, 1.0),
-    _f("jitter.ge_drop_bad", "", 1.0, "Gilbert-Elliott: drop probability in the bad state",
+    _f("jitter.ge_drop_bad", "", _JIT.ge_drop_bad, "Gilbert-Elliott: drop probability in the bad state",
        "rig.jitter.ge_drop_bad", 0.0, 1.0),
-    _f("watchdog_timeout", "s", 0.3, "no valid command for this long -> neutral",
+    _f("watchdog_timeout", "s", _DRV.watchdog_timeout, "no valid command for this long -> neutral",
        "rig.driver.watchdog_timeout", effect="restart"),
 )
 
@@ -240,17 +252,17 @@ DEVICES: tuple[ParamSpec, ...] = tuple(
     spec for dev in _DEVS for spec in (
         _c(f"{dev}.fault", _FAULT_MODES if dev == "esc" else tuple(m for m in _FAULT_MODES
                                                                     if m != "overtemp"),
-           "none", f"fault mode of the {dev} (see drivers/devices.py)",
+           _FAULT.mode, f"fault mode of the {dev} (see drivers/devices.py)",
            f"rig.devices.faults.{dev}.mode"),
-        _f(f"{dev}.delay", "s", 0.0, "late_reply: status delay", f"rig.devices.faults.{dev}.delay",
+        _f(f"{dev}.delay", "s", _FAULT.delay, "late_reply: status delay", f"rig.devices.faults.{dev}.delay",
            0.0, 10.0),
-        _c(f"{dev}.corrupt", CORRUPT_KINDS, "random",
+        _c(f"{dev}.corrupt", CORRUPT_KINDS, _FAULT.corrupt,
            "corrupt: what is corrupted", f"rig.devices.faults.{dev}.corrupt"),
-        _f(f"{dev}.prob", "", 1.0, "corrupt: probability per status frame",
+        _f(f"{dev}.prob", "", _FAULT.prob, "corrupt: probability per status frame",
            f"rig.devices.faults.{dev}.prob", 0.0, 1.0),
-        *((_f(f"{dev}.ramp", "degC/s", 5.0, "overtemp: temperature ramp",
+        *((_f(f"{dev}.ramp", "degC/s", _FAULT.ramp, "overtemp: temperature ramp",
               f"rig.devices.faults.{dev}.ramp", 0.0, None),) if dev == "esc" else ()),
-        _b(f"{dev}.silent", False, "stuck: without the fault bit",
+        _b(f"{dev}.silent", _FAULT.silent, "stuck: without the fault bit",
            f"rig.devices.faults.{dev}.silent"),
     ))
 
@@ -258,6 +270,16 @@ DECLARATIONS: dict[str, tuple[ParamSpec, ...]] = {
     "controller": CONTROLLER, "plant": PLANT, "driver": DRIVER, "devices": DEVICES}
 NODE_PARAMS = tuple(DECLARATIONS)
 _BY_NAME = {(node, s.name): s for node, specs in DECLARATIONS.items() for s in specs}
+_BY_KEY = {s.scenario_key: s for specs in DECLARATIONS.values() for s in specs}
+
+
+def scenario_default(key: str) -> Any:
+    """The declared default of the live parameter behind scenario key ``key`` (e.g.
+    ``current.direction_deg``): the scenario defaults take theirs from here."""
+    try:
+        return _BY_KEY[key].default
+    except KeyError:
+        raise ParamError(f"no parameter is declared for scenario key {key!r}") from None
 
 
 def spec(node: str, name: str) -> ParamSpec:

@@ -11,15 +11,16 @@ from __future__ import annotations
 import copy
 import math
 import tomllib
-from dataclasses import dataclass, field, replace
+from dataclasses import MISSING, dataclass, field, fields, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from controller.gains import Gains, GainsError, UnstableGains
-from controller.tde import ControllerConfigError, ControllerParams
+from controller.tde import INERTIA_FRACTIONS, ControllerConfigError, ControllerParams
 from drivers.limits import FinLimits, LimitConfigError, ThrusterLimits
-from hil.params.declarations import ParamError
+from hil.params.declarations import ParamError, scenario_default
+from hil.scenario.rig import RigConfig, RigConfigError
 from plant.actuators import ActuatorParams, ActuatorParamsError
 from plant.sensors import SensorConfig, SensorConfigError
 from plant.vehicle import Vehicle, VehicleError, load_vehicle
@@ -35,36 +36,48 @@ class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the key."""
 
 
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "run": {"name": "run", "duration": 0.0, "seed": 1, "output": "runs", "plant_rate": 10.0,
-            # hil sim: "direct" (controller -> actuator dynamics) or "driver" (through the CAN
-            # driver's pure core and the emulated devices, rig.driver/jitter/devices apply)
-            "command_path": "direct"},
-    "vehicle": {"name": "remus100"},
-    "reference": {"type": "figure8"},
-    "controller": {
-        "attitude": "flight_path", "period": 0.1, "window": 128,
-        "beta_u": 0.7, "beta_q": 0.0, "beta_r": 0.0,
-        # inertial gains as fractions of the vehicle's true inertia in command units at the
-        # reference speed (docs/controller.md); an absolute m_u/m_q/m_r overrides a fraction
-        "m_u_frac": 0.2, "m_q_frac": 0.3, "m_r_frac": 0.3, "m_u": None, "m_q": None, "m_r": None,
-        "k_delta_s": -1.0, "k_delta_r": -1.0, "anti_windup": True, "hold_steps": 5,
-        "gains": {},
-    },
-    "limits": {"n_max": None, "ndot_max": None, "sign": "forbid", "reverse_dwell": 1.0,
-               "fin_max_deg": None, "fin_rate_deg": None},
-    "actuators": {"thruster_tau": None, "fin_tau": None, "fin_rate_deg": None,
-                  "thruster_rate": math.inf},
-    "current": {"speed": 0.1, "direction_deg": 45.0, "vertical": 0.0},
-    "sensors": {},
-    "initial": {"offset": [0.0, 0.0, 0.0]},
-    # scheduled changes: [[schedule]] t = 60.0, set = { "controller.gains.K_y" = 0.3 }
-    "schedule": [],
-    # the multi-process rig (hil launch / hil node); see hil/node.py RigConfig
-    "rig": {"vehicle": "auv1", "clock": "lockstep", "time_scale": 1.0, "zenoh_port": 7450,
-            "zenoh_host": "127.0.0.1", "zenoh_config": "", "zenoh": {}, "can": {},
-            "driver": {}, "jitter": {}, "devices": {}, "capture": True, "secure": ""},
-}
+def _defaults() -> dict[str, Any]:
+    """The built-in scenario: every value that is also a live parameter comes from its
+    declaration (which takes it from the dataclass it ends up in), the others from their
+    dataclass (``ControllerParams``, ``RigConfig``); only scenario-only keys are written here."""
+    d = scenario_default
+    cp = ControllerParams()
+    rig = {f.name: (f.default_factory() if f.default is MISSING  # type: ignore[misc]
+                    else f.default) for f in fields(RigConfig)}
+    return {
+        "run": {"name": "run", "duration": 0.0, "seed": d("run.seed"), "output": "runs",
+                "plant_rate": d("run.plant_rate"),
+                # hil sim: "direct" (controller -> actuator dynamics) or "driver" (through the
+                # CAN driver's pure core and the emulated devices, rig.driver/jitter/devices)
+                "command_path": "direct"},
+        "vehicle": {"name": "remus100"},
+        "reference": {"type": "figure8"},
+        "controller": {
+            **{k: d(f"controller.{k}") for k in ("attitude", "period", "window", "beta_u",
+                                                  "beta_q", "beta_r", "anti_windup",
+                                                  "hold_steps")},
+            # inertial gains as fractions of the vehicle's true inertia in command units at
+            # the reference speed (docs/controller.md); an absolute m_u/m_q/m_r overrides
+            **{f"m_{ax}_frac": frac for ax, frac in INERTIA_FRACTIONS.items()},
+            **{f"m_{ax}": d(f"controller.m_{ax}") for ax in INERTIA_FRACTIONS},
+            "k_delta_s": cp.k_delta_s, "k_delta_r": cp.k_delta_r,
+            "gains": {},
+        },
+        "limits": {k: d(f"limits.{k}") for k in ("n_max", "ndot_max", "sign", "reverse_dwell",
+                                                 "fin_max_deg", "fin_rate_deg")},
+        "actuators": {"thruster_tau": None, "fin_tau": None, "fin_rate_deg": None,
+                      "thruster_rate": math.inf},
+        "current": {k: d(f"current.{k}") for k in ("speed", "direction_deg", "vertical")},
+        "sensors": {},
+        "initial": {"offset": [0.0, 0.0, 0.0]},
+        # scheduled changes: [[schedule]] t = 60.0, set = { "controller.gains.K_y" = 0.3 }
+        "schedule": [],
+        # the multi-process rig (hil launch / hil node); see hil/scenario/rig.py RigConfig
+        "rig": rig,
+    }
+
+
+DEFAULTS: dict[str, dict[str, Any]] = _defaults()
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("rig", "zenoh"), ("rig", "can"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
 
@@ -338,7 +351,6 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
     if not (isinstance(off, list) and len(off) == 3
             and all(isinstance(v, (int, float)) and math.isfinite(v) for v in off)):
         raise ScenarioError(f"initial.offset must be 3 numbers (m, NED), got {off!r}")
-    from hil.scenario.rig import RigConfig, RigConfigError
 
     try:
         rig = RigConfig.from_dict(cfg["rig"])
