@@ -32,9 +32,11 @@ def machine() -> str:
 
 
 def pct(xs, q: float) -> float:
-    """The nearest-rank q-quantile of ``xs`` (NaN when empty)."""
-    s = sorted(xs)
-    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))] if s else float("nan")
+    """The q-quantile of ``xs`` (NaN when empty): the rig's one percentile,
+    :func:`hil.stats.percentile` (linear between the closest ranks)."""
+    from hil.stats import percentile
+
+    return percentile(xs, q)
 
 
 def write_section(key: str, title: str, body: str) -> None:

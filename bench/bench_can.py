@@ -5,7 +5,7 @@ turn, counters and checksums as the codec makes them) paced at the bitrate; a sp
 receives and checks them. Reported: delivered/sent (must be all, in order), the achieved frame
 rate as a fraction of the theoretical back-to-back rate of those frames at the bitrate (target
 >= 90 %), one-way latency, and as a floor the same latency for bare UDP datagrams between the
-same two processes over the same group (environment.md: compare tails with a floor, not in
+same two processes over the same group (docs/environment.md: compare tails with a floor, not in
 absolute terms). Usage: ``python bench/bench_can.py [--frames 20000] [--no-write]``.
 """
 
@@ -28,6 +28,7 @@ from _report import write_section  # noqa: E402
 from drivers.bustiming import frame_bits
 from drivers.codec import FrameEncoder  # noqa: E402
 from hil.runtime import sleep_until
+from hil.stats import percentile
 from hil.transport.can.bus import open_bus
 from hil.transport.can.config import BusConfig, free_port, unique_udp_channel
 
@@ -141,8 +142,8 @@ def run(n: int, bitrate: int) -> dict:
 
 
 def pct(a: np.ndarray, q: float) -> float:
-    a = a[np.isfinite(a)]
-    return float(np.percentile(a, q)) if a.size else float("nan")
+    """The ``q``-th percentile (0..100) of the finite samples: :func:`hil.stats.percentile`."""
+    return percentile(a[np.isfinite(a)].tolist(), q / 100.0)
 
 
 def body(r: dict) -> str:
@@ -183,7 +184,7 @@ Run: `python bench/bench_can.py --frames {n}`.
 {table}
 
 The driver busy-waits the last 200 µs of every slot, so at full load it spins nearly all the
-time (one core). Latency tails on these VMs are set by host stalls (environment.md): compare
+time (one core). Latency tails on these VMs are set by host stalls (docs/environment.md): compare
 the ratio to the floor, not the absolute p99. A sender that is late does not catch up (the bus
 was idle meanwhile), so stalls show up as a lower achieved rate, not as bursts.
 """

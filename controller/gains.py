@@ -1,4 +1,5 @@
-"""Gains of the coupled error dynamics and their stability check (paper eq. 21-23, spec §7).
+"""Gains of the coupled error dynamics and their stability check (paper eq. 21-23;
+docs/controller.md, "Gains and their check").
 
 Closed-loop characteristic polynomials (errata fixed: eq. 23c has alpha_theta * K_z):
 
@@ -28,7 +29,8 @@ class UnstableGains(ValueError):
     def __init__(self, unstable: list["Polynomial"]):
         self.unstable = unstable
         msg = "; ".join(
-            f"p_c{p.axis} = {p.text()} has poles {p.poles_text()} (not all Re < 0)" for p in unstable)
+            f"p_c{p.axis} = {p.text()} has poles {p.poles_text()} (not all Re < 0)"
+            for p in unstable)
         super().__init__(f"gains are not Hurwitz: {msg}")
 
     def __reduce__(self):

@@ -1,4 +1,4 @@
-"""Reference trajectories for the trajectory-tracking controller (controller-spec §1 and §9).
+"""Reference trajectories for the trajectory-tracking controller (docs/controller.md, "Reference").
 
 Every path is a geometric curve ``P(φ)`` (NED, z positive down, metres) re-timed by ARC LENGTH so
 that it is flown at the constant commanded ground speed ``speed``:
@@ -6,7 +6,7 @@ that it is flown at the constant commanded ground speed ``speed``:
     η_d(t) = P(φ(s)),   s = speed · t,
 
 where ``φ(s)`` inverts the arc-length function ``s(φ) = ∫₀^φ |P_φ| dφ``.  (A literal parametric
-timing such as ``x = A sin ωt`` is not flyable: spec §9.)
+timing such as ``x = A sin ωt`` is not flyable: docs/controller.md, "Flyable paths".)
 
 How ``φ(s)`` is obtained
     * ``s(φ)`` is tabulated on a fine φ-grid with a 10-point Gauss–Legendre rule per interval
@@ -33,7 +33,7 @@ Outside ``[0, duration]`` (documented choice)
     their end values.  Position and velocity are continuous at the ends; ``η̈`` (curvature) jumps to
     zero there.  The runner only asks for ``t ∈ [0, duration]``.
 
-Desired states (spec §1 table) are returned by ``desired(t)`` (scalar, pure ``math``, Python floats)
+Desired states (docs/controller.md) are returned by ``desired(t)`` (scalar, pure ``math``, floats)
 and ``desired_array(t)`` (vectorised numpy, same numbers to ~1e-12).  ``ψ_d`` is continuous
 (unwrapped): the winding number of ``atan2`` is precomputed on the s-grid at construction, so
 ``desired(t)`` stays a pure function of ``t``.
@@ -82,7 +82,7 @@ class InvalidPath(ValueError):
 
 
 class Desired(NamedTuple):
-    """Desired states of spec §1 at time ``t`` (all Python floats)."""
+    """Desired states (docs/controller.md, "Reference") at time ``t`` (all Python floats)."""
 
     t: float
     x: float  # η_d, m (NED)
@@ -138,7 +138,7 @@ def _max_pitch(value: Any) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# chain rule + spec §1 table (shared by the scalar and the vectorised path)
+# chain rule + the desired-state table of docs/controller.md (scalar and vectorised path)
 # --------------------------------------------------------------------------------------------
 def _hermite5(p0, v0, a0, p1, v1, a1):
     """Quintic Hermite coefficients (ascending powers of w ∈ [0,1]); v, a pre-scaled by h, h²."""
@@ -190,7 +190,7 @@ class ReferencePath:
         return self._T
 
     def desired(self, t: float) -> Desired:
-        """Spec §1 desired states at time ``t`` (pure function of t; Python floats)."""
+        """The desired states of docs/controller.md at time ``t`` (pure function of t; floats)."""
         t = float(t)
         if t != t or t in (math.inf, -math.inf):
             raise ValueError(f"t must be finite, got {t!r}")

@@ -17,8 +17,14 @@ from dataclasses import dataclass, field, fields, replace
 from enum import IntFlag
 from typing import NamedTuple, Protocol
 
-from drivers.limits import (ChannelState, FinLimits, ThrusterLimits, ThrusterState, limit_fin,
-                            limit_thruster)
+from drivers.limits import (
+    ChannelState,
+    FinLimits,
+    ThrusterLimits,
+    ThrusterState,
+    limit_fin,
+    limit_thruster,
+)
 
 from .gains import Gains, require_hurwitz
 
@@ -102,7 +108,8 @@ class ControllerParams:
     def __post_init__(self) -> None:
         for k in ("m_u", "m_q", "m_r", "period", "min_ground_speed"):
             v = getattr(self, k)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) \
+                    or not (math.isfinite(v) and v > 0):
                 raise ControllerConfigError(f"{k} must be a finite number > 0, got {v!r}")
         for k in ("beta_u", "beta_q", "beta_r"):
             v = getattr(self, k)
@@ -203,7 +210,8 @@ def _wrap(a: float) -> float:
     return a - math.pi
 
 
-def _filtered(win: tuple[float, ...], h: float, n: int, beta: float) -> tuple[tuple[float, ...], float]:
+def _filtered(win: tuple[float, ...], h: float, n: int, beta: float
+              ) -> tuple[tuple[float, ...], float]:
     win = (win + (h,))[-n:] if len(win) >= n else win + (h,)
     return win, (1.0 - beta) * h + beta * (sum(win) / len(win))
 

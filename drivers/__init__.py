@@ -3,8 +3,9 @@
 Pure core (no I/O, no clock): :mod:`drivers.limits` (actuator limits), :mod:`drivers.codec`
 (frames of ``auv.dbc``: encoder, checking decoder, fin mixing), :mod:`drivers.jitter`
 (seeded delay / drop injection), :mod:`drivers.driver` (command -> limits -> frames, watchdog,
-heartbeat, feedback) and :mod:`drivers.devices` (emulated ESC and fin servos with faults). Submodules are imported on first use, so importing
-``drivers.limits`` (as the controller does) does not load cantools or numpy.
+heartbeat, feedback) and :mod:`drivers.devices` (emulated ESC and fin servos with faults).
+Submodules are imported on first use, so importing ``drivers.limits`` (as the controller
+does) does not load cantools or numpy.
 """
 
 from __future__ import annotations

@@ -335,7 +335,8 @@ class DeviceBank:
             for fin, a in zip(self._fins, mix_fins(initial.delta_s, initial.delta_r)):
                 fin.angle = fin.setpoint = float(a)
         self._by_name = {d.name: d for d in self._devices}
-        self._late: list[tuple[float, int, str, list[WireFrame]]] = []  # (release, seq, dev, frames)
+        # (release, seq, dev, frames)
+        self._late: list[tuple[float, int, str, list[WireFrame]]] = []
         self._late_seq = 0
         self._t: float | None = None
         names = ["rx.heartbeat", "rx.ignored"]

@@ -52,9 +52,9 @@ from drivers.codec import (
     DriverState,
     fin_command_name,
     hardware_ceilings,
-    wire_field,
     mix_fins,
     unmix_fins,
+    wire_field,
 )
 from drivers.jitter import JitterConfig, JitterConfigError, JitterSchedule, JitterStats
 from drivers.limits import (
@@ -350,7 +350,8 @@ class Feedback(NamedTuple):
         return out
 
     def as_message(self, t: float | None = None, k: int = -1) -> dict[str, Any]:
-        """Fields of the rig's ``feedback`` message (hil/messages.py); NaN = never heard."""
+        """Fields of the rig's ``feedback`` message (hil/transport/messages.py); NaN = never
+        heard."""
         nan = math.nan
 
         def f(x: float | None) -> float:

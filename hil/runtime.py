@@ -15,16 +15,22 @@ def sleep_until(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
     spin: float = SPIN_BEFORE,
+    stop: threading.Event | None = None,
 ) -> float:
     """Wait until ``clock() >= deadline``: sleep to ``spin`` s before it, busy-wait the rest
-    (a plain sleep wakes ~155 µs late here, this ~3 µs). Returns the clock at wake-up."""
+    (a plain sleep wakes ~155 µs late here, this ~3 µs). With ``stop``, the sleep is a wait on
+    it (at most 50 ms at a time) and a set ``stop`` returns at once. Returns the clock at
+    wake-up. The one deadline sleep of the rig (CAN pacing, the nodes' timers)."""
     while True:
         now = clock()
         rem = deadline - now
-        if rem <= 0.0:
+        if rem <= 0.0 or (stop is not None and stop.is_set()):
             return now
         if rem > spin:
-            sleep(rem - spin)
+            if stop is None:
+                sleep(rem - spin)
+            else:
+                stop.wait(min(rem - spin, 0.05))
 
 
 class RigClock:
@@ -38,14 +44,13 @@ class RigClock:
     def now(self) -> float:
         return self.t0 + (time.monotonic() - self._m0) * self.scale
 
+    def monotonic_at(self, t: float) -> float:
+        """The ``time.monotonic()`` at which this clock reads ``t``."""
+        return self._m0 + (t - self.t0) / self.scale
+
     def sleep_until(self, t: float, stop: threading.Event) -> None:
-        """Sleep to ~0.2 ms before ``t``, then spin (measured: 3 us late at p50 here)."""
-        while not stop.is_set():
-            left = (t - self.now()) / self.scale
-            if left <= 0:
-                return
-            if left > 0.0003:
-                stop.wait(min(left - 0.0002, 0.05))
+        """Until the clock reads ``t`` (or ``stop`` is set): :func:`sleep_until`."""
+        sleep_until(self.monotonic_at(t), stop=stop)
 
 
 def install_stop_handlers(stop: threading.Event) -> None:

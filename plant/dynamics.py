@@ -50,7 +50,8 @@ def make_derivatives(veh: Vehicle) -> Derivatives:
         "N_vv", "N_rr", "N_uv", "N_ur", "N_wp", "N_pq", "N_uudr"))
     T_nn, T_nu, Q_nn = veh.prop["T_nn"], veh.prop["T_nu"], veh.prop["Q_nn"]
     WB = W - B
-    # hydrostatic moment arms: r_g x f_g + r_b x f_b with f = (-s_th, c_th s_ph, c_th c_ph) * (W, -B)
+    # hydrostatic moment arms: r_g x f_g + r_b x f_b
+    # with f = (-s_th, c_th s_ph, c_th c_ph) * (W, -B)
     gx, gy, gz = xg * W - xb * B, yg * W - yb * B, zg * W - zb * B
     mi = np.linalg.inv(veh.mass_matrix()).tolist()
     (a00, a01, a02, a03, a04, a05), (a10, a11, a12, a13, a14, a15), \
@@ -94,8 +95,10 @@ def make_derivatives(veh: Vehicle) -> Derivatives:
         dr_ = a50 * X + a51 * Y + a52 * Z + a53 * K + a54 * M + a55 * N
         # kinematics (ZYX Euler), current added in NED
         sth_cph, sth_sph = sth * cph, sth * sph
-        dx = cps * cth * u + (cps * sth_sph - sps * cph) * v + (cps * sth_cph + sps * sph) * w + c[0]
-        dy = sps * cth * u + (sps * sth_sph + cps * cph) * v + (sps * sth_cph - cps * sph) * w + c[1]
+        dx = (cps * cth * u + (cps * sth_sph - sps * cph) * v
+              + (cps * sth_cph + sps * sph) * w + c[0])
+        dy = (sps * cth * u + (sps * sth_sph + cps * cph) * v
+              + (sps * sth_cph - cps * sph) * w + c[1])
         dz = -sth * u + cth_sph * v + cth_cph * w + c[2]
         qs_rc = q * sph + r * cph
         dph = p + qs_rc * tan(th)

@@ -145,8 +145,10 @@ class Sensors:
         cn, ce, cd = current
         # R^T c (ZYX)
         cu = cps * cth * cn + sps * cth * ce - sth * cd
-        cv = (cps * sth * sph - sps * cph) * cn + (sps * sth * sph + cps * cph) * ce + cth * sph * cd
-        cw = (cps * sth * cph + sps * sph) * cn + (sps * sth * cph - cps * sph) * ce + cth * cph * cd
+        cv = ((cps * sth * sph - sps * cph) * cn + (sps * sth * sph + cps * cph) * ce
+              + cth * sph * cd)
+        cw = ((cps * sth * cph + sps * sph) * cn + (sps * sth * cph - cps * sph) * ce
+              + cth * cph * cd)
         d = self._dvl
         sv = c.vel_std
         gu, gv, gw = u + cu + sv * d.normal(), v + cv + sv * d.normal(), w + cw + sv * d.normal()
@@ -156,7 +158,8 @@ class Sensors:
         elif c.dvl_dropout_rate > 0.0 and ev.uniform() < c.dvl_dropout_rate * dt:
             self._dropout_left = -c.dvl_dropout_mean * math.log(1.0 - ev.uniform())
             self.dvl_dropouts += 1
-        if self._glitch_left == 0 and c.dvl_glitch_rate > 0.0 and ev.uniform() < c.dvl_glitch_rate * dt:
+        if self._glitch_left == 0 and c.dvl_glitch_rate > 0.0 \
+                and ev.uniform() < c.dvl_glitch_rate * dt:
             self._glitch_left = c.dvl_glitch_samples
             self._glitch = c.dvl_glitch_std * ev.normal()
             self.dvl_glitches += 1
@@ -171,7 +174,9 @@ class Sensors:
         # rotate to NED with the measured attitude, as the vehicle's navigation would
         sph, cph, sth, cth = math.sin(mph), math.cos(mph), math.sin(mth), math.cos(mth)
         sps, cps = math.sin(mps), math.cos(mps)
-        vn = cps * cth * gu + (cps * sth * sph - sps * cph) * gv + (cps * sth * cph + sps * sph) * gw
-        ve = sps * cth * gu + (sps * sth * sph + cps * cph) * gv + (sps * sth * cph - cps * sph) * gw
+        vn = (cps * cth * gu + (cps * sth * sph - sps * cph) * gv
+              + (cps * sth * cph + sps * sph) * gw)
+        ve = (sps * cth * gu + (sps * sth * sph + cps * cph) * gv
+              + (sps * sth * cph - cps * sph) * gw)
         vd = -sth * gu + cth * sph * gv + cth * cph * gw
         return Measurement(t, mx, my, mz, mph, mth, mps, gu, mq, mr, vn, ve, vd)

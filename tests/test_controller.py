@@ -55,6 +55,7 @@ def test_tde_uses_applied_command_and_window():
     p = P.with_(window=3, beta_u=0.5)
     mem = initial_memory(p, n0=1000.0)
     hs = []
+    prev_tau = math.nan  # the applied command of the step before
     for k in range(5):
         m = meas_on_ref(u=REF.u + 0.01 * k)
         cmd, diag, mem = step(m, REF, p, mem)

@@ -692,4 +692,5 @@ def test_unjittered_heartbeat_leaves_when_produced_commands_still_delayed():
         assert {f.kind for f in later} == ({"command", "heartbeat"} if flag else {"command"})
         hb = [f for f in first + later if f.kind == "heartbeat"][0]
         assert hb.t_release == hb_t
-        assert d.counters["frames.heartbeat"] == 1 and d.counters["frames.sent"] == len(first + later)
+        assert d.counters["frames.heartbeat"] == 1
+        assert d.counters["frames.sent"] == len(first + later)

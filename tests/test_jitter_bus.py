@@ -24,7 +24,7 @@ Thresholds:
 - distributions: two-sample Kolmogorov-Smirnov test of a stream's measured delays against
   50,000 synthetic delays = draws from scipy's distribution of its configuration (not from
   drivers.jitter) + floor latencies resampled; the top 2 % of both samples is trimmed (host
-  stalls of 20-60 ms hit ~1 % of the time here, see environment.md). Pass if p > 0.001;
+  stalls of 20-60 ms hit ~1 % of the time here, see docs/environment.md). Pass if p > 0.001;
   negative control: the same measured delays against a wrong configuration (upper bound /
   median 20 % too large) must give p < 0.001. The seeds (1, 2) are fixed, so the schedules
   draw the same delays every run (one-sample KS against the exact CDF: p = 0.96 / 0.57), which
@@ -285,8 +285,8 @@ def test_drops_measured_at_the_receiver(run) -> None:
 
 
 def test_floor_latency(run) -> None:
-    """Scheduled release -> receiver: well within a millisecond at p50 (environment.md: bus
-    round trip p50 ~55 µs); the tail is the host's and is not asserted."""
+    """Scheduled release -> receiver: well within a millisecond at p50 (docs/environment.md: bus
+    one-way p50 67 µs in docs/benchmarks.md); the tail is the host's and is not asserted."""
     lat = run[0].latency
     assert (lat > 0).all()
     assert np.median(lat) < 1e-3, f"floor latency p50 {np.median(lat) * 1e6:.0f} µs"

@@ -50,7 +50,8 @@ def test_a_multi_set_is_all_or_nothing(scn):
     t = controller_table(scn.controller)
     before = dict(t.values)
     r = t.set({"K_y": 0.3, "window": 0})
-    assert not r.accepted and set(r.refused) == {"window"} and "outside [1, 100000]" in r.refused["window"]
+    assert not r.accepted and set(r.refused) == {"window"}
+    assert "outside [1, 100000]" in r.refused["window"]
     assert t.values == before and t.version == 0
     r = t.set({"K_y": 0.3, "K_psi": 1.2, "window": 64})
     assert r.accepted and r.version == 1 and r.old == {"K_y": 0.216, "K_psi": 1.08, "window": 128}
@@ -439,9 +440,8 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     assert [(e["source"], e["k"]) for e in ev2] == [("schedule", k)]
     assert sorted(live) == sorted(sched) and len(live) == steps
     assert all(live[j] == sched[j] for j in live)  # identical, step for step
-    plain = launch(load_scenario("figure8", {"run": {"duration": DURATION},
-                                             "rig": isolated_rig("p")}),
-                   tmp_path / "plain", progress=False)
+    launch(load_scenario("figure8", {"run": {"duration": DURATION}, "rig": isolated_rig("p")}),
+           tmp_path / "plain", progress=False)
     base, _ = _commands(tmp_path / "plain")
     assert all(base[j] == live[j] for j in range(k))  # nothing changed before step k
     assert any(base[j] != live[j] for j in range(k, k + 5))  # and it did from step k on

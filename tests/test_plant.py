@@ -138,7 +138,7 @@ def test_vehicle_file_errors(tmp_path):
 @pytest.mark.parametrize("fin,rate_idx,angle_idx", [("ds", 10, 4), ("dr", 11, 5)])
 def test_open_loop_fin_step_responses(fin, rate_idx, angle_idx):
     """A +5 deg fin step from steady cruise: +delta_s pitches the nose down (q < 0, theta
-    falls), +delta_r turns the nose to port (r < 0, psi falls), as remus100.md states."""
+    falls), +delta_r turns the nose to port (r < 0, psi falls), as docs/remus100.md states."""
     a_step = (NTRIM, math.radians(5), 0.0) if fin == "ds" else (NTRIM, 0.0, math.radians(5))
     s = CRUISE
     base = CRUISE

@@ -34,9 +34,9 @@ def test_extended_id_frames_are_not_read_as_dbc_frames(tmp_path):
 def test_nan_and_inf_are_recorded_as_null(tmp_path):
     r = McapRecorder(tmp_path / "run.mcap")
     r.write("hil/auv1/plant/clock", "clock", {"k": 1, "t": 0.1, "dt": 0.1, "stop": False}, 1)
-    r.write("hil/auv1/driver/diag", "diag", {"t": 0.1, "node": "driver", "state": "x",
-                                             "counters": {"a": 1.0},
-                                             "stats": {"nan": float("nan"), "inf": float("inf")}}, 2)
+    r.write("hil/auv1/driver/diag", "diag",
+            {"t": 0.1, "node": "driver", "state": "x", "counters": {"a": 1.0},
+             "stats": {"nan": float("nan"), "inf": float("inf")}}, 2)
     r.close()
     (_, _, clock), (_, _, diag) = list(read_mcap(tmp_path / "run.mcap"))
     assert clock == {"k": 1, "t": 0.1, "dt": 0.1, "stop": False}

@@ -1,4 +1,4 @@
-"""Tests for controller.reference (spec §1 table, §9 flyable figure-eight)."""
+"""Tests for controller.reference (docs/controller.md, "Reference" and "Flyable paths")."""
 
 from __future__ import annotations
 
@@ -177,7 +177,7 @@ def test_end_points_and_length(path):
 
 
 # ------------------------------------------------------------------------------------------
-# figure-eight numbers (spec §9)
+# figure-eight numbers (docs/controller.md, "Flyable paths")
 # ------------------------------------------------------------------------------------------
 def test_figure_eight_duration():
     p = FigureEight()

@@ -29,7 +29,7 @@ def test_dvl_measures_ground_velocity():
     _, ms = sample(cfg, n=1)
     m = ms[0]
     # body water velocity rotated to NED plus the current
-    cth, sth, cps, sps = math.cos(STATE[4]), math.sin(STATE[4]), math.cos(STATE[5]), math.sin(STATE[5])
+    cth, sth, cps = math.cos(STATE[4]), math.sin(STATE[4]), math.cos(STATE[5])
     u, w = STATE[6], STATE[8]
     vn = cps * cth * u + cps * sth * w + CUR[0]
     assert m.vn == pytest.approx(vn, abs=1e-12)

@@ -33,7 +33,8 @@ def test_default_flight_path_tracks_within_015(default_run):
 def test_paper_form_tracks_within_055():
     s = run(load_scenario("figure8-paper")).summary
     assert not s["diverged"] and total(s) <= 0.55
-    # the paper's structural vertical offset shows up (spec §9): worse than the flight-path form
+    # the paper's structural vertical offset shows up (docs/controller.md, "Two forms of the
+    # attitude error"): worse than the flight-path form
     assert s["table1_rms_m"]["vertical"] > 0.2
 
 
@@ -146,7 +147,8 @@ def test_default_integrator_within_1cm_of_1khz_open_loop():
             cmd = Actuators(1300.0 + 200 * math.sin(0.2 * t), math.radians(3) * math.sin(0.3 * t),
                             math.radians(8) * math.sin(0.1 * t))
             for _ in range(int(round(0.1 * rate))):
-                am, a1 = actuators_at(a, cmd, scn.actuators, h / 2), actuators_at(a, cmd, scn.actuators, h)
+                am = actuators_at(a, cmd, scn.actuators, h / 2)
+                a1 = actuators_at(a, cmd, scn.actuators, h)
                 s = rk4_step(f, s, a, am, a1, scn.current, h)
                 a = a1
             out.append(s[:3])

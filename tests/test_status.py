@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 import random
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -162,14 +164,17 @@ def test_status_watch_refreshes_until_sigint(rig_run):
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "status", str(rig_run.scenario),
                           "--watch", "--json", "--duration", "1"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    got: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [got.put(x) for x in p.stdout], daemon=True)
+    reader.start()
+    lines = []
     try:
-        time.sleep(3.5)
+        while len(lines) < 2:  # the event: two refreshes printed, the watch loop is running
+            lines.append(json.loads(got.get(timeout=60.0)))
     finally:
         p.send_signal(signal.SIGINT)
-        out, err = p.communicate(timeout=15.0)
+        _, err = p.communicate(timeout=15.0)
     assert p.returncode == 0, err
-    lines = [json.loads(x) for x in out.splitlines() if x.strip()]
-    assert len(lines) >= 2, out
     assert set(NODES) <= set(lines[-1]["nodes_alive"])
 
 

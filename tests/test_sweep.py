@@ -170,7 +170,8 @@ def test_diverged_and_failed_runs_are_rows_with_their_seed(tmp_path):
     bad = st[((60.0, 0, 0), 0.01, 4)]
     assert bad["status"] == "diverged" and bad["diverged"] and "tracking error" in bad["reason"]
     err = st[((0, 0, 0), -1, 3)]
-    assert err["status"] == "error" and "low <= high" in err["reason"] and err["rms_total_m"] is None
+    assert err["status"] == "error" and "low <= high" in err["reason"]
+    assert err["rms_total_m"] is None
     assert res.info["ok"] == 2 and res.info["diverged"] == 2 and res.info["error"] == 4
     pts = {tuple(p["initial.offset"]) + (p["rig.jitter.high"],): p for p in res.points}
     assert pts[(60.0, 0, 0, 0.01)]["diverged"] == 2

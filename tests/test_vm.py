@@ -1,4 +1,4 @@
-"""hil vm (the QEMU guest with a real vcan0) and its pytest integration (hil/vm_pytest.py).
+"""hil vm (the QEMU guest with a real vcan0) and its pytest integration (hil/vm/pytest_plugin.py).
 
 Three kinds of tests:
 - the pure pieces (modinfo, module order, cpio, init script, QEMU command line, vmlinuz) and the

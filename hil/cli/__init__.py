@@ -30,7 +30,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         m = s["table1_rms_m"]
         t = s["timing"]
         print(f"scenario {scn.name} (seed {scn.seed}, {s['duration_s']:.1f} s, "
-              f"attitude {scn.controller.attitude}){'  DIVERGED: ' + s['diverged_reason'] if s['diverged'] else ''}")
+              f"attitude {scn.controller.attitude})"
+              f"{'  DIVERGED: ' + s['diverged_reason'] if s['diverged'] else ''}")
         print(table1_row(m))
         print(f"rudder chatter {s['chatter_rms_step']['rudder_deg']:.3f} deg/step, saturation "
               f"thruster {s['saturation_share']['thruster']['magnitude']:.1%} stern "
@@ -66,7 +67,7 @@ def _cmd_gains(args: argparse.Namespace) -> int:
 
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
-    from hil.scenario.loader import builtin_scenarios, resolve_path
+    from hil.scenario.files import builtin_scenarios, resolve_path
 
     for name in builtin_scenarios():
         first = resolve_path(name).read_text().splitlines()[0].lstrip("# ").strip()

@@ -13,6 +13,7 @@ import time
 from collections import Counter
 from typing import TYPE_CHECKING, Any, Callable
 
+from hil.options import OptionError, parse_assignments
 from hil.transport.can.config import BusConfig, BusConfigError, Frame
 
 if TYPE_CHECKING:
@@ -42,13 +43,11 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     """The :class:`BusConfig` of ``--bus`` options (later ones win)."""
-    d: dict[str, str] = {}
-    for item in getattr(args, "bus", None) or []:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise BusConfigError(f"--bus takes KEY=VALUE, got {item!r}")
-        d[key.strip()] = value.strip()
-    return BusConfig.from_dict(d)
+    try:
+        return BusConfig.from_dict(dict(parse_assignments(getattr(args, "bus", None) or [],
+                                                          "--bus")))
+    except OptionError as e:
+        raise BusConfigError(str(e)) from None
 
 
 def _describe(cfg: BusConfig) -> str:
@@ -185,20 +184,6 @@ def _cmd_dump(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_value(text: str) -> Any:
-    t = text.strip()
-    if t.lower() in ("true", "false"):
-        return t.lower() == "true"
-    try:
-        return int(t, 0)
-    except ValueError:
-        pass
-    try:
-        return float(t)
-    except ValueError:
-        raise CanCliError(f"signal value must be a number or true/false, got {text!r}") from None
-
-
 def _parse_raw(text: str) -> tuple[int, bytes, bool]:
     ident, _, hexdata = text.partition("#")
     if not ident or len(ident) > 8 or hexdata.upper().startswith("R") or hexdata.startswith("#"):
@@ -230,12 +215,14 @@ def _cmd_send(args: argparse.Namespace) -> int:
     else:
         from drivers.codec import FrameEncoder
 
-        signals: dict[str, Any] = {}
-        for item in args.signals:
-            key, sep, value = item.partition("=")
-            if not sep or not key:
-                raise CanCliError(f"signals are SIGNAL=VALUE, got {item!r}")
-            signals[key] = _parse_value(value)
+        try:
+            signals: dict[str, Any] = dict(parse_assignments(args.signals, "a signal"))
+        except OptionError as e:
+            raise CanCliError(f"signals are SIGNAL=VALUE: {e}") from None
+        for key, value in signals.items():
+            if not isinstance(value, (bool, int, float)):
+                raise CanCliError(f"signal value must be a number or true/false, got "
+                                  f"{key}={value!r}")
         enc = FrameEncoder()
         if args.frame not in enc.counters:
             raise CanCliError(f"unknown message {args.frame!r} (known: "

@@ -1,4 +1,5 @@
-"""What every ``hil`` subcommand shares: the user error, the dispatcher, the scenario and Zenoh options."""
+"""What every ``hil`` subcommand shares: the user error, the dispatcher, the scenario and
+Zenoh options."""
 
 from __future__ import annotations
 
@@ -16,15 +17,15 @@ def _with_params_file(args: argparse.Namespace, over: dict) -> dict:
     path = getattr(args, "params", None)
     if not path:
         return over
-    from hil.scenario.loader import _merge_free, read_toml
+    from hil.scenario.files import merge_overrides, read_toml
 
-    return _merge_free(read_toml(path, "--params"), over)
+    return merge_overrides(read_toml(path, "--params"), over)
 
 
 def _rig_overrides(args: argparse.Namespace) -> dict:
     """--params and --set plus the Zenoh flags: --zenoh KEY=VALUE (JSON values) and
     --zenoh-config FILE."""
-    from hil.scenario.loader import parse_overrides
+    from hil.scenario.files import parse_overrides
     from hil.transport.session import parse_zenoh_overrides
 
     over = _with_params_file(args, parse_overrides(args.set or []))

@@ -14,14 +14,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from hil.params.declarations import (
-    DECLARATIONS,
-    NODE_PARAMS,
-    flatten,
-    markdown_table,
-    scenario_changes,
-    to_scenario,
-)
+from hil.options import OptionError, parse_assignments
+from hil.transport.topics import NODES as NODE_PARAMS  # the nodes that serve parameters
+
+
+def _declarations() -> Any:  # imported on use: `hil --help` must not load the cores
+    from hil.params import declarations
+
+    return declarations
 
 __all__ = ["add_parser", "cmd_param"]
 
@@ -34,10 +34,9 @@ def _rig(args: argparse.Namespace) -> Any:
     from dataclasses import replace
 
     from hil.cli.common import _rig_overrides
-    from hil.scenario.loader import load_scenario
+    from hil.scenario.files import load_rig
 
-    scn = load_scenario(args.scenario, _rig_overrides(args))
-    rig = scn.rig
+    rig = load_rig(args.scenario, _rig_overrides(args))
     if args.vehicle:
         rig = replace(rig, vehicle=args.vehicle)
     from hil.transport.secure import client_overrides
@@ -63,17 +62,10 @@ def _fmt(v: Any) -> str:
 
 
 def _parse_assignments(items: list[str]) -> dict[str, Any]:
-    from hil.scenario.loader import _parse_value
-
-    out: dict[str, Any] = {}
-    for it in items:
-        if "=" not in it:
-            raise ParamCliError(f"expected NAME=VALUE, got {it!r}")
-        k, v = it.split("=", 1)
-        if not k.strip():
-            raise ParamCliError(f"expected NAME=VALUE, got {it!r}")
-        out[k.strip()] = _parse_value(v.strip())
-    return out
+    try:
+        return dict(parse_assignments(items, "a parameter"))
+    except OptionError as e:
+        raise ParamCliError(f"expected NAME=VALUE: {e}") from None
 
 
 def _resolve(node: str | None, values: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -82,7 +74,8 @@ def _resolve(node: str | None, values: dict[str, Any]) -> dict[str, dict[str, An
         return {node: values}
     out: dict[str, dict[str, Any]] = {}
     for name, v in values.items():
-        owners = [n for n, specs in DECLARATIONS.items() if any(s.name == name for s in specs)]
+        owners = [n for n, specs in _declarations().DECLARATIONS.items()
+                  if any(s.name == name for s in specs)]
         if not owners:
             raise ParamCliError(f"no node declares a parameter {name!r} (hil param list)")
         if len(owners) > 1:
@@ -100,7 +93,8 @@ def _client(args: argparse.Namespace):
 
 def _print_outcome(r: dict[str, Any]) -> None:
     if r.get("outcome") == "accepted":
-        changes = ", ".join(f"{k} {_fmt(r['old'].get(k))} -> {_fmt(v)}" for k, v in r["new"].items())
+        changes = ", ".join(f"{k} {_fmt(r['old'].get(k))} -> {_fmt(v)}"
+                            for k, v in r["new"].items())
         print(f"{r['node']}: accepted, version {r['version']}, from step {r['k']} "
               f"(t = {r['t']:.3f} s): {changes}")
     else:
@@ -113,7 +107,7 @@ def cmd_param(args: argparse.Namespace) -> int:
     action = args.action
     words = list(args.words or [])
     if action == "table":
-        print(markdown_table())
+        print(_declarations().markdown_table())
         return 0
     from hil.params.service import ParamServiceError
 
@@ -177,10 +171,11 @@ def _set_all(args: argparse.Namespace, targets: dict[str, dict[str, Any]],
 
 
 def _load_targets(path: Path, node: str | None) -> dict[str, dict[str, Any]]:
-    from hil.scenario.loader import read_toml
+    from hil.scenario.files import read_toml
 
     data = read_toml(path, "hil param load")
-    per_node, unknown = scenario_changes(flatten(data))
+    decl = _declarations()
+    per_node, unknown = decl.scenario_changes(decl.flatten(data))
     if unknown:
         raise ParamCliError(f"{path}: no live parameter for {', '.join(unknown)}")
     if node is not None:
@@ -224,7 +219,7 @@ def _get(replies: dict[str, dict[str, Any]], as_json: bool) -> int:
 def _dump(replies: dict[str, dict[str, Any]], args: argparse.Namespace) -> int:
     import tomli_w
 
-    frag = to_scenario({n: r["values"] for n, r in replies.items()})
+    frag = _declarations().to_scenario({n: r["values"] for n, r in replies.items()})
     vers = ", ".join(f"{n} v{r['version']}" for n, r in sorted(replies.items()))
     text = (f"# live parameters of vehicle {args.vehicle or 'of the scenario'}, "
             f"{time.strftime('%Y-%m-%d %H:%M:%S')} ({vers})\n# load with `hil param load FILE`, "

@@ -25,7 +25,8 @@ def add_parser(subparsers: Any) -> Any:
         prof = init_profile(args.directory, args.tuner, tuple(args.viewer or ("viewer",)),
                             args.force)
         d = Path(args.directory)
-        print(f"wrote {d}/users.txt and {', '.join(f'{u}.credentials' for u in [RIG_USER, prof['tuner'], *prof['read_only']])}")
+        users = [RIG_USER, prof['tuner'], *prof['read_only']]
+        print(f"wrote {d}/users.txt and {', '.join(f'{u}.credentials' for u in users)}")
         print(f"run the rig with: hil launch SCENARIO --set rig.secure={d}")
         print(f"tune with:        hil param set --set rig.secure={d} --credentials "
               f"{d}/{prof['tuner']}.credentials controller K_y=0.3")

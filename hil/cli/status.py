@@ -8,24 +8,23 @@ import sys
 from dataclasses import replace
 from typing import Any
 
-from hil.rig.monitor import Monitor, StatusError, _dumps, collect, render_text
-from hil.transport.session import connect_only, endpoints_text
-
 
 def _rig_from_args(args: argparse.Namespace) -> Any:
-    from hil.scenario.loader import load_scenario, parse_overrides
+    from hil.rig.monitor import StatusError
+    from hil.scenario.files import load_rig, parse_overrides
 
     d = args.duration
     if not (isinstance(d, (int, float)) and math.isfinite(d) and 0 < d <= 3600):
         raise StatusError(f"--duration must be a number of seconds in (0, 3600], got {d!r}")
-    scn = load_scenario(args.scenario, parse_overrides(args.set or []))
-    rig = scn.rig
+    rig = load_rig(args.scenario, parse_overrides(args.set or []))
     if args.vehicle is not None:
         rig = replace(rig, vehicle=args.vehicle)  # validated by RigConfig.__post_init__
     return rig
 
 
 def cmd_status(args: argparse.Namespace) -> int:
+    from hil.rig.monitor import StatusError, _dumps, collect, render_text
+
     rig = _rig_from_args(args)
     if not args.watch:
         try:
@@ -48,8 +47,10 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 def _watch(rig: Any, window: float, as_json: bool) -> int:
     """Refresh every second (rates over the last ``window`` s) until Ctrl-C or SIGTERM."""
+    from hil.rig.monitor import Monitor, StatusError, _dumps, render_text
     from hil.runtime import install_stop_handlers
     from hil.transport.participant import Participant
+    from hil.transport.session import connect_only, endpoints_text
 
     eps = endpoints_text(rig)
     tty = sys.stdout.isatty() and not as_json

@@ -66,11 +66,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     else:
         info = res.info
         t = info["timing"]
+        agg = t['aggregate_real_time_factor']
         print(f"sweep {args.scenario}: {info['runs_done']}/{info['runs_planned']} runs "
               f"({len(res.points)} grid point{'s' * (len(res.points) != 1)} x {len(spec.seeds)} "
               f"seed{'s' * (len(spec.seeds) != 1)}) in "
               f"{t['wall_time_s']:.1f} s on {info['jobs']} worker{'s' * (info['jobs'] != 1)} "
-              f"({_fmt(t['aggregate_real_time_factor'] and round(t['aggregate_real_time_factor']))}x "
+              f"({_fmt(agg and round(agg))}x "
               f"real time in aggregate); ok {info['ok']}, diverged {info['diverged']}, "
               f"error {info['error']}" + ("  INTERRUPTED" if info["interrupted"] else ""))
         keys = [a.key for a in spec.grid]

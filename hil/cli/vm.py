@@ -1,4 +1,4 @@
-"""``hil vm prepare|run|status``: the throwaway QEMU guest with a real vcan0 (hil/vm.py)."""
+"""``hil vm prepare|run|status``: the throwaway QEMU guest with a real vcan0 (hil/vm/guest.py)."""
 
 from __future__ import annotations
 

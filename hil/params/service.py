@@ -1,6 +1,6 @@
 """The parameter service over Zenoh: a queryable per node, an audit event per set, a client.
 
-Keys (``hil/<vehicle>/param/<node>``, see hil/topics.py ``param_key``):
+Keys (``hil/<vehicle>/param/<node>``, see hil/transport/topics.py ``param_key``):
 
 - ``get hil/<v>/param/<node>`` (or ``?op=get;names=a,b``) -> the node's values and version;
   ``hil/<v>/param/<node>/<name>`` -> one value; ``hil/<v>/param/*`` -> every node answers.

@@ -90,7 +90,8 @@ def write_report(run_dir: str | Path) -> list[Path]:
 
     e = path_frame_errors(c)
     fig, axs = plt.subplots(4, 1, figsize=(9, 8), sharex=True)
-    for a, (i, name) in zip(axs, enumerate(("along-track ^Dx_e", "lateral ^Dy_e", "vertical ^Dz_e"))):
+    names = ("along-track ^Dx_e", "lateral ^Dy_e", "vertical ^Dz_e")
+    for a, (i, name) in zip(axs, enumerate(names)):
         a.plot(t, e[:, i], "C0", lw=1)
         a.set_ylabel(f"{name} [m]", fontsize=8)
         a.grid(alpha=0.3)

@@ -75,5 +75,6 @@ def read_summary(run_dir: str | Path) -> dict[str, Any]:
 
 
 def final_diag_path(run_dir: Path, node: str) -> Path:
-    """Where a node leaves its last counters and stats as it stops (``hil.rig.node.RigNode.publish_diag``)."""
+    """Where a node leaves its last counters and stats as it stops
+    (``hil.rig.node.RigNode.publish_diag``)."""
     return Path(run_dir) / f"{node}-diag.json"

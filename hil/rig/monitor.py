@@ -1,14 +1,15 @@
 """``hil status``: who is up on a running rig and how its topics are doing (the rig's
 ``ros2 node list`` + ``ros2 topic hz``).
 
-It joins the rig as a connect-only Zenoh peer (``Participant("status", rig, listen=False)``: no port of
-its own, no liveliness token, multicast scouting off like every rig session) on the endpoints
-of the scenario's ``[rig]`` section, and for ``--duration`` seconds watches
+It joins the rig as a connect-only Zenoh peer (``Participant("status", rig, listen=False)``:
+no port of its own, no liveliness token, multicast scouting off like every rig session) on
+the endpoints of the scenario's ``[rig]`` section, and for ``--duration`` seconds watches
 
 - the nodes' liveliness tokens (``hil/<vehicle>/alive/*``): who is up, when each appeared or went;
-- every topic of :data:`hil.transport.topics.TOPICS`: rate over the window against the registry's nominal
-  rate (times the rig's speed, measured from ``plant/clock``: lockstep runs faster than real
-  time), age of the last message, decode errors, stale per the registry's ``stale_after``;
+- every topic of :data:`hil.transport.topics.TOPICS`: rate over the window against the
+  registry's nominal rate (times the rig's speed, measured from ``plant/clock``: lockstep
+  runs faster than real time), age of the last message, decode errors, stale per the
+  registry's ``stale_after``;
 - each node's latest ``diag``: state, its non-zero drop/error/reject/timeout counters, stats.
 
 Exit status: 0 if at least one node answered, 1 if none did ("no rig node reachable at ..."),

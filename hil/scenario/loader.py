@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
-import tomllib
 from dataclasses import MISSING, dataclass, field, fields, replace
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +18,15 @@ from controller.gains import Gains, GainsError, UnstableGains
 from controller.tde import INERTIA_FRACTIONS, ControllerConfigError, ControllerParams
 from drivers.limits import FinLimits, LimitConfigError, ThrusterLimits
 from hil.params.declarations import ParamError, scenario_default
+from hil.scenario.files import (  # noqa: F401  (the loader's public names, re-exported)
+    ScenarioError,
+    builtin_scenarios,
+    merge_overrides,
+    parse_overrides,
+    read_scenario,
+    read_toml,
+    resolve_path,
+)
 from hil.scenario.rig import RigConfig, RigConfigError
 from plant.actuators import ActuatorParams, ActuatorParamsError
 from plant.sensors import SensorConfig, SensorConfigError
@@ -31,9 +38,6 @@ __all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_scenarios", "r
 
 COMMAND_PATHS = ("direct", "driver")
 
-
-class ScenarioError(ValueError):
-    """A scenario that cannot be run; the message names the key."""
 
 
 def _defaults() -> dict[str, Any]:
@@ -111,50 +115,8 @@ class Scenario:
         return int(round(self.plant_rate * self.controller.period))
 
 
-def builtin_scenarios() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("hil").joinpath("scenarios").iterdir()
-                  if p.name.endswith(".toml"))
-
-
-def resolve_path(name_or_path: str | Path) -> Path:
-    p = Path(name_or_path)
-    if p.is_file():
-        return p
-    res = resources.files("hil").joinpath("scenarios", f"{name_or_path}.toml")
-    if res.is_file():
-        return Path(str(res))
-    raise ScenarioError(
-        f"scenario not found: {name_or_path!r} (a TOML file, or one of: "
-        f"{', '.join(builtin_scenarios())})")
-
-
-def _parse_value(text: str) -> Any:
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text  # a bare word is a string: --set controller.attitude=paper
-
-
-def parse_overrides(items: list[str]) -> dict[str, Any]:
-    """``["controller.K_y=0.3", "run.seed=2"]`` -> nested dict."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ScenarioError(f"--set expects key=value, got {item!r}")
-        key, val = item.split("=", 1)
-        parts = key.strip().split(".")
-        if len(parts) < 2 or not all(parts):
-            raise ScenarioError(f"--set key must be section.key, got {key!r}")
-        d = out
-        for p in parts[:-1]:
-            d = d.setdefault(p, {})
-            if not isinstance(d, dict):
-                raise ScenarioError(f"--set {key}: {p} is not a section")
-        d[parts[-1]] = _parse_value(val.strip())
-    return out
-
-
-def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = ()) -> dict[str, Any]:
+def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = ()
+           ) -> dict[str, Any]:
     out = copy.deepcopy(base)
     for k, v in over.items():
         here = path + (k,)
@@ -165,28 +127,6 @@ def _merge(base: dict[str, Any], over: dict[str, Any], path: tuple[str, ...] = (
             raise ScenarioError(f"unknown scenario key {where!r} (known here: {known})")
         if isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = _merge(out[k], v, here)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def read_toml(path: str | Path, what: str = "") -> dict[str, Any]:
-    """A TOML file as a dict; a missing or malformed file is a ScenarioError naming it."""
-    p = Path(path)
-    if not p.is_file():
-        raise ScenarioError(f"{what + ': ' if what else ''}no such file: {p}")
-    try:
-        return tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{what + ' ' if what else ''}{p}: {e}") from None
-
-
-def _merge_free(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """Deep merge of two override trees (no key checks: load_scenario checks the result)."""
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge_free(out[k], v)
         else:
             out[k] = copy.deepcopy(v)
     return out
@@ -207,12 +147,7 @@ def load_scenario(name_or_path: str | Path | dict[str, Any],
     if isinstance(name_or_path, dict):
         data, source = name_or_path, ""
     else:
-        p = resolve_path(name_or_path)
-        try:
-            data = tomllib.loads(p.read_text())
-        except tomllib.TOMLDecodeError as e:
-            raise ScenarioError(f"{p}: {e}") from None
-        source = str(p)
+        data, source = read_scenario(name_or_path)
     cfg = _merge(DEFAULTS, data)
     if overrides:
         cfg = _merge(cfg, overrides)
@@ -228,10 +163,11 @@ def load_scenario(name_or_path: str | Path | dict[str, Any],
 
 
 def _schedule(cfg: dict[str, Any], source: str
-              ) -> tuple[tuple[tuple[float, Scenario], ...], tuple[tuple[float, dict[str, Any]], ...]]:
+              ) -> tuple[tuple[tuple[float, Scenario], ...],
+                         tuple[tuple[float, dict[str, Any]], ...]]:
     """Each scheduled change is validated now, by building the scenario it leads to. Returns
     (t, scenario in force from t) and (t, the change as flat scenario keys) — the rig's nodes
-    apply the latter through their parameter tables (hil/params.py), as a live set."""
+    apply the latter through their parameter tables (hil/params/declarations.py), as a live set."""
     from hil.params.declarations import flatten, scenario_changes
 
     events = cfg["schedule"]
@@ -240,7 +176,10 @@ def _schedule(cfg: dict[str, Any], source: str
     out = []
     sets = []
     current = cfg
-    for i, ev in enumerate(sorted(events, key=lambda e: e.get("t", 0.0) if isinstance(e, dict) else 0)):
+    def _t(e: Any) -> Any:
+        return e.get("t", 0.0) if isinstance(e, dict) else 0
+
+    for i, ev in enumerate(sorted(events, key=_t)):
         if not isinstance(ev, dict) or set(ev) != {"t", "set"} or not isinstance(ev["set"], dict):
             raise ScenarioError(f"schedule[{i}] must have exactly t = <s> and set = {{...}}")
         t = _num(ev, "t", f"schedule[{i}]")
@@ -357,7 +296,8 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
     except (RigConfigError, TypeError) as e:
         raise ScenarioError(str(e)) from None
     return Scenario(
-        rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref, controller=cp,
+        rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref,
+        controller=cp,
         actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,
         output=str(run["output"]), plant_rate=plant_rate, command_path=run["command_path"],
         initial_offset=tuple(float(v) for v in off), inertia_true=true)

@@ -24,7 +24,7 @@ class RigConfig:
     zenoh_host: str = "127.0.0.1"
     zenoh_config: str = ""  # a JSON5 file for multi-host set-ups (endpoints, routers, auth)
     zenoh: Mapping[str, Any] = field(default_factory=dict)  # KEY=VALUE overrides
-    can: Mapping[str, Any] = field(default_factory=dict)  # hil.transport.can.config.BusConfig fields
+    can: Mapping[str, Any] = field(default_factory=dict)  # hil.transport.can.BusConfig fields
     driver: Mapping[str, Any] = field(default_factory=dict)  # drivers.driver.DriverConfig
     jitter: Mapping[str, Any] = field(default_factory=dict)  # drivers.jitter.JitterConfig
     devices: Mapping[str, Any] = field(default_factory=dict)  # drivers.devices.DeviceConfig

@@ -9,10 +9,12 @@ Two command paths (``run.command_path``):
 - ``direct`` (default): the controller's command drives the actuator dynamics at once.
 - ``driver``: the command goes through the CAN driver's pure core and the emulated devices,
   the same objects and settings as the rig's driver and devices nodes
-  (:class:`drivers.driver.ActuatorDriver` built by :func:`hil.scenario.actuation.driver_config`, with
+  (:class:`drivers.driver.ActuatorDriver` built by
+  :func:`hil.scenario.actuation.driver_config`, with
   ``rig.driver`` and ``rig.jitter``; :class:`drivers.devices.DeviceBank` built by
   :func:`hil.scenario.actuation.device_config`, with ``rig.devices``; both speaking
-  ``rig.driver.protocol``, by :func:`hil.scenario.actuation.protocol_profile`), frames passed in memory:
+  ``rig.driver.protocol``, by :func:`hil.scenario.actuation.protocol_profile`), frames passed
+  in memory:
   command -> ``poll`` -> frames -> ``DeviceBank.on_frame`` at their release time; each step
   the devices' status frames go back to ``ActuatorDriver.on_frame``, and the controller's
   anti-windup gets what the driver put on the wire, as in the rig. Time is simulated: a

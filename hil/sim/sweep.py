@@ -45,7 +45,9 @@ import numpy as np
 
 from drivers.driver import CHANNELS
 from drivers.limits import Limit
-from hil.scenario.loader import ScenarioError, _parse_value, load_scenario, parse_overrides
+from hil.options import parse_value
+from hil.scenario.loader import ScenarioError, load_scenario, parse_overrides
+from hil.stats import percentile
 
 __all__ = ["GridAxis", "SweepSpec", "RunTask", "SweepResult", "parse_grid", "run_task",
            "point_summary", "execute", "write_plots", "RUN_COLUMNS", "STAT_METRICS",
@@ -139,7 +141,7 @@ def parse_grid(items: Iterable[str]) -> tuple[GridAxis, ...]:
         key, text = item.split("=", 1)
         key = key.strip()
         texts = tuple(_split_values(text))
-        axes.append(GridAxis(key, tuple(_parse_value(t) for t in texts), texts))
+        axes.append(GridAxis(key, tuple(parse_value(t) for t in texts), texts))
     keys = [a.key for a in axes]
     dup = sorted({k for k in keys if keys.count(k) > 1})
     if dup:
@@ -349,9 +351,9 @@ def _stats(values: Sequence[float]) -> dict[str, float | None]:
     a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
     if a.size == 0:
         return dict.fromkeys(STATISTICS)
-    p5, p50, p95 = np.percentile(a, [5.0, 50.0, 95.0])
-    return {"mean": float(a.mean()), "p5": float(p5), "p50": float(p50), "p95": float(p95),
-            "max": float(a.max())}
+    s = sorted(a.tolist())
+    p5, p50, p95 = (percentile(s, q, presorted=True) for q in (0.05, 0.5, 0.95))
+    return {"mean": float(a.mean()), "p5": p5, "p50": p50, "p95": p95, "max": float(a.max())}
 
 
 def point_summary(rows: Sequence[Mapping[str, Any]], grid: Sequence[GridAxis],

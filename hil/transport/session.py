@@ -16,6 +16,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
+from hil.options import OptionError, parse_assignments
+
 __all__ = ["ZenohConfigError", "make_config", "open_session", "node_endpoints", "LEASE_MS"]
 
 LEASE_MS = 1000
@@ -83,17 +85,12 @@ def _is_json5(text: str) -> bool:
 
 
 def parse_zenoh_overrides(items: Iterable[str]) -> dict[str, Any]:
-    """``--zenoh connect/endpoints='["tcp/10.0.0.2:7447"]'`` -> {key: value}."""
-    out = {}
-    for it in items:
-        if "=" not in it:
-            raise ZenohConfigError(f"--zenoh expects KEY=VALUE, got {it!r}")
-        k, v = it.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v)
-        except ValueError:
-            out[k.strip()] = v
-    return out
+    """``--zenoh connect/endpoints='["tcp/10.0.0.2:7447"]'`` -> {key: value} (values:
+    hil.options, TOML)."""
+    try:
+        return dict(parse_assignments(items, "--zenoh"))
+    except OptionError as e:
+        raise ZenohConfigError(str(e)) from None
 
 
 def open_session(listen: list[str], connect: list[str], file: str | Path | None = None,

@@ -1,7 +1,7 @@
 """One registry of the rig's topics as data: key expression, message type, rate.
 
 Keys are ``hil/<vehicle>/<node>/<topic>``; liveliness tokens ``hil/<vehicle>/alive/<node>``;
-parameter services (queries) ``hil/<vehicle>/param/<node>[/<name>]`` (hil/param_service.py).
+parameter services (queries) ``hil/<vehicle>/param/<node>[/<name>]`` (hil/params/service.py).
 Staleness thresholds derive from the rates here, so no consumer hard-codes its own.
 """
 

@@ -5,7 +5,7 @@ socketcan tests are
 
 - run **natively** where ``AF_CAN`` works and ``vcan0`` is up (a user's Linux host with
   ``modprobe vcan``, or inside the guest itself);
-- otherwise run **inside one QEMU guest** (hil/vm.py), booted once per session on the first
+- otherwise run **inside one QEMU guest** (hil/vm/guest.py), booted once per session on the first
   such test: each is replaced by a proxy with the same node id that reports the guest's
   outcome — pass, skip with its reason, or failure with the guest's traceback;
 - otherwise **skipped** with the reason (no kernel CAN here, and no guest: no QEMU, not Linux,

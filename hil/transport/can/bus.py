@@ -5,7 +5,7 @@
 - ``virtual``: python-can's in-process bus (unit tests);
 - ``udp_multicast``: python-can's UDP multicast bus, the rig's cross-process bus on this host.
   Only an **interface-local IPv6 group** (``ff01::/16``) is accepted and the hop limit is
-  always 0, so frames never leave the host (docs: environment.md). Two deviations from plain
+  always 0, so frames never leave the host (docs/environment.md). Two deviations from plain
   python-can, both for correctness: frames are sent from a second socket on an ephemeral
   port, so a bus can drop its own looped-back frames by their source port (python-can's
   udp_multicast delivers a bus its own frames even with ``receive_own_messages=False``), and
@@ -14,7 +14,7 @@
   The wire format stays python-can's (msgpack), so ``can.viewer`` etc. interoperate;
 - ``socketcan``: Linux kernel CAN (``can0``, ``vcan0``), receive buffer raised as for
   udp_multicast; :class:`BusUnavailable` where the kernel has no CAN support (these build
-  machines: the tests run it in a QEMU guest, hil/vm.py).
+  machines: the tests run it in a QEMU guest, hil/vm/guest.py).
 
 Pacing: a frame occupies the bus for :func:`frame_bits` bit times (the real stuffed length of
 that frame, CRC-15 included). ``send`` waits (sleep to ~200 µs before the slot, then
