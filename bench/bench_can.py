@@ -29,8 +29,9 @@ from drivers.bustiming import frame_bits
 from drivers.codec import FrameEncoder  # noqa: E402
 from hil.runtime import sleep_until
 from hil.stats import percentile
+from hil.testing import free_udp_port
 from hil.transport.can.bus import open_bus
-from hil.transport.can.config import BusConfig, free_port, unique_udp_channel
+from hil.transport.can.config import BusConfig, unique_udp_channel
 
 TARGET_RATE = 0.90  # fraction of the theoretical frame rate
 FLOOR_N = 5000  # bare datagrams for the latency floor
@@ -97,8 +98,8 @@ def receiver(cfg: dict, n: int, floor_port: int, ready, rx_done, results) -> Non
 
 
 def run(n: int, bitrate: int) -> dict:
-    cfg = BusConfig(channel=unique_udp_channel("bench_can"), port=free_port(), bitrate=bitrate)
-    floor_port = free_port()
+    cfg = BusConfig(channel=unique_udp_channel("bench_can"), port=free_udp_port(), bitrate=bitrate)
+    floor_port = free_udp_port()
     frames = traffic(n)
     bits = np.array([frame_bits(i, d) for i, d in frames])
     ctx = multiprocessing.get_context("spawn")

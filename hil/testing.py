@@ -1,41 +1,107 @@
-"""Helpers for tests that run the rig: isolated ports and CAN groups per run."""
+"""Helpers for tests that run the rig: ports that cannot race, and a CAN group per run.
+
+Ports come from :func:`reserve_ports`: a block of consecutive ports *below* the kernel's
+ephemeral range (``/proc/sys/net/ipv4/ip_local_port_range``), so no connecting socket of any
+process can be handed one of them, held by an advisory lock file for the life of the process
+that reserved it, so two test runs on one host never share a block, and checked free by
+binding each port (TCP on 127.0.0.1, UDP on ``::``) before it is handed over. What remains is
+a process that explicitly binds one of those ports itself; the check catches one that already
+has.
+"""
 
 from __future__ import annotations
 
+import fcntl
+import os
 import random
 import socket
+import tempfile
+import time
+from pathlib import Path
+from typing import IO, Callable, TypeVar
 
-from hil.transport.can.config import free_port, unique_udp_channel
+from hil.transport.can.config import unique_udp_channel
 
-__all__ = ["free_tcp_base", "isolated_rig"]
+__all__ = ["reserve_ports", "free_tcp_base", "free_udp_port", "isolated_rig", "as_sets",
+           "wait_for"]
+
+T = TypeVar("T")
+
+LOCK_DIR = Path(tempfile.gettempdir()) / "auv-hil-ports"
+LOWEST = 20000  # ports below this are left to services
+_HELD: list[IO[str]] = []  # lock files of this process's blocks (released at exit)
 
 
-def _tcp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default, and the IANA range starts at 49152
+
+
+def _bindable(port: int) -> bool:
+    for family, kind, addr in ((socket.AF_INET, socket.SOCK_STREAM, "127.0.0.1"),
+                               (socket.AF_INET6, socket.SOCK_DGRAM, "::")):
+        with socket.socket(family, kind) as s:
+            try:
+                s.bind((addr, port))
+            except OSError:
+                return False
     return True
 
 
-def free_tcp_base(n: int = 4, tries: int = 200) -> int:
-    """A base port with ``n`` consecutive free TCP ports on 127.0.0.1."""
-    rng = random.Random()
+def reserve_ports(n: int = 1, tries: int = 500) -> int:
+    """The first of ``n`` consecutive ports reserved for this process (TCP and UDP)."""
+    top = _ephemeral_low() - n
+    if top <= LOWEST:
+        raise RuntimeError(f"no room below the ephemeral port range for {n} ports")
+    LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    rng = random.Random(os.getpid() ^ id(_HELD))
     for _ in range(tries):
-        base = rng.randrange(20000, 60000 - n)
-        if all(_tcp_free(base + i) for i in range(n)):
+        base = rng.randrange(LOWEST, top) // n * n  # blocks of n never overlap each other
+        lock = open(LOCK_DIR / f"{n}-{base}.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        if all(_bindable(base + i) for i in range(n)):
+            _HELD.append(lock)  # held until this process exits
             return base
-    raise RuntimeError("no free port range found")
+        lock.close()
+    raise RuntimeError(f"no free block of {n} ports found in {tries} tries")
+
+
+def free_tcp_base(n: int = 4) -> int:
+    """A base port with ``n`` consecutive ports reserved (the rig's Zenoh ports)."""
+    return reserve_ports(n)
+
+
+def free_udp_port() -> int:
+    """One port reserved (a udp_multicast CAN bus)."""
+    return reserve_ports(1)
 
 
 def isolated_rig(seed: object = None) -> dict:
     """``rig`` overrides giving a run its own Zenoh ports and CAN group (parallel-safe)."""
     return {"zenoh_port": free_tcp_base(4),
-            "can": {"channel": unique_udp_channel(seed), "port": free_port()}}
+            "can": {"channel": unique_udp_channel(seed), "port": free_udp_port()}}
 
 
 def as_sets(rig: dict) -> list[str]:
     """The same overrides as ``--set`` arguments for ``hil launch`` / ``hil node``."""
     return [f"rig.zenoh_port={rig['zenoh_port']}", f"rig.can.channel=\"{rig['can']['channel']}\"",
             f"rig.can.port={rig['can']['port']}"]
+
+
+def wait_for(check: Callable[[], T], timeout: float, what: str, poll: float = 0.05) -> T:
+    """``check()``'s first truthy value; an AssertionError naming ``what`` if none comes
+    within ``timeout`` s (a deadline for a machine 2-3x slower than this one, not a pace)."""
+    end = time.monotonic() + timeout
+    while True:
+        v = check()
+        if v:
+            return v
+        if time.monotonic() >= end:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(poll)

@@ -28,6 +28,7 @@ from drivers.bustiming import LoadMeter, crc15, frame_bits
 from drivers.codec import FrameDecoder, FrameEncoder, load_database
 from hil.cli import can as can_cli
 from hil.cli import main as hil_main
+from hil.testing import free_udp_port
 from hil.transport.can.bus import open_bus, open_buses
 from hil.transport.can.capture import CaptureWriter, read_capture
 from hil.transport.can.config import (
@@ -37,7 +38,6 @@ from hil.transport.can.config import (
     BusConfigError,
     BusUnavailable,
     Frame,
-    free_port,
     socketcan_available,
     unique_udp_channel,
 )
@@ -136,7 +136,7 @@ def _virtual_cfg(**kw) -> BusConfig:
 
 
 def _udp_cfg(request, **kw) -> BusConfig:
-    return BusConfig(channel=unique_udp_channel(request.node.nodeid), port=free_port(), **kw)
+    return BusConfig(channel=unique_udp_channel(request.node.nodeid), port=free_udp_port(), **kw)
 
 
 # ----------------------------------------------------------------------------- back-ends
@@ -296,7 +296,7 @@ class TestUdp:
                 assert s.getsockopt(socket.IPPROTO_IPV6, socket.IPV6_MULTICAST_HOPS) == 0
 
     def test_groups_on_one_port_are_isolated(self, request):
-        port = free_port()
+        port = free_udp_port()
         a = open_bus(BusConfig(channel=unique_udp_channel("a"), port=port))
         b = open_bus(BusConfig(channel=unique_udp_channel("b"), port=port))
         try:
@@ -505,7 +505,7 @@ def test_unique_channels_and_free_ports():
     assert len(chans) == 50
     for ch in chans:
         assert BusConfig(channel=ch).channel == ch
-    assert 0 < free_port() < 65536
+    assert 0 < free_udp_port() < 65536
 
 
 # ----------------------------------------------------------------------------- capture
@@ -706,7 +706,7 @@ def test_udp_own_frames_are_dropped_in_the_kernel():
     """The bus's own looped-back datagrams never wake its receiver (a BPF filter on the source
     port); the other receivers on the group still get every frame."""
     cfg = BusConfig.from_dict({"interface": "udp_multicast", "channel": unique_udp_channel("own"),
-                               "port": free_port(), "pace": False})
+                               "port": free_udp_port(), "pace": False})
     with open_bus(cfg) as a, open_bus(cfg) as b:
         for i in range(20):
             a.send(0x100, bytes([i] * 8))

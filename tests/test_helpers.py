@@ -98,3 +98,36 @@ def test_sleep_until_with_a_fake_clock_and_a_stop_flag():
     t0 = t.now()
     t.sleep_until(t0 + 60.0, stop)  # a set stop returns at once, not in a minute
     assert t.now() - t0 < 30.0
+
+
+def test_reserved_ports_lie_below_the_ephemeral_range_and_never_overlap():
+    from hil.testing import _ephemeral_low, reserve_ports
+
+    blocks = [reserve_ports(4) for _ in range(20)]
+    ports = [b + i for b in blocks for i in range(4)]
+    assert len(set(ports)) == len(ports)  # no port handed out twice in this process
+    assert all(20000 <= p < _ephemeral_low() for p in ports)
+
+
+def test_a_block_locked_by_another_process_is_not_handed_out(tmp_path, monkeypatch):
+    """Two test runs on one host: the other run's lock file keeps its block."""
+    import subprocess
+    import sys
+
+    import hil.testing as t
+
+    monkeypatch.setattr(t, "LOCK_DIR", tmp_path)
+    monkeypatch.setattr(t, "_ephemeral_low", lambda: 20010)  # room for two blocks of 4 only
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import fcntl, sys; f = open(sys.argv[1], 'w'); "
+         "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()",
+         str(tmp_path / "4-20000.lock")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+        text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"  # the event: the lock is taken
+        assert {t.reserve_ports(4, tries=50)} == {20004}
+        with pytest.raises(RuntimeError, match="no free block"):
+            t.reserve_ports(4, tries=50)  # 20004 is ours now, 20000 the other process's
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=10)

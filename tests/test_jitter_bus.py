@@ -51,8 +51,9 @@ from scipy import stats
 
 from drivers.jitter import JitterConfig, JitterSchedule
 from hil.runtime import sleep_until
+from hil.testing import free_udp_port
 from hil.transport.can.bus import open_bus
-from hil.transport.can.config import BusConfig, free_port, unique_udp_channel
+from hil.transport.can.config import BusConfig, unique_udp_channel
 
 N = 2000  # frames per stream
 PERIOD = 1e-3  # s between two submits of one stream
@@ -186,7 +187,7 @@ def _send_all(bus, streams: list[Stream]) -> None:
 
 def _run(request) -> list[Stream]:
     """One run: a receiver process, all streams interleaved on one fresh bus."""
-    bus_cfg = BusConfig(channel=unique_udp_channel(request.node.nodeid), port=free_port(),
+    bus_cfg = BusConfig(channel=unique_udp_channel(request.node.nodeid), port=free_udp_port(),
                         bitrate=BITRATE, pace=True)
     streams = [Stream(i, cfg) for i, cfg in enumerate(STREAMS)]
     limit = RUN_LIMIT + 40.0

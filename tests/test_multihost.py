@@ -28,7 +28,8 @@ from pathlib import Path
 
 import pytest
 
-from hil.transport.can.config import free_port, unique_udp_channel
+from hil.testing import free_udp_port
+from hil.transport.can.config import unique_udp_channel
 from hil.transport.topics import NODES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,7 +139,7 @@ def _tail(path: Path, n: int = 15) -> str:
 def test_plant_and_vehicle_in_two_namespaces(netns, tmp_path):
     plant_ep = f"tcp/{netns.addr_a}:{PORT}"
     local = {n: f"tcp/127.0.0.1:{PORT + i}" for i, n in enumerate(NODES) if n != "plant"}
-    channel, can_port = unique_udp_channel("multihost"), free_port()
+    channel, can_port = unique_udp_channel("multihost"), free_udp_port()
     can = f'rig.can={{channel="{channel}", port={can_port}}}'
     # gossip off: the mesh is explicit, and the plant never hears of loopback locators
     gossip = ["--set", "rig.zenoh.scouting/gossip/enabled=false"]

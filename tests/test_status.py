@@ -6,9 +6,7 @@ from __future__ import annotations
 import json
 import os
 import queue
-import random
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -21,7 +19,7 @@ import pytest
 from hil.cli import main as cli_main
 from hil.rig.monitor import Monitor, collect, render_text
 from hil.scenario.rig import RigConfig
-from hil.transport.can.config import free_port, unique_udp_channel
+from hil.testing import free_tcp_base
 from hil.transport.messages import encode
 from hil.transport.session import connect_only
 from hil.transport.topics import NODES, TOPICS
@@ -30,64 +28,9 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 
 
-def free_base_port(n: int = 4, tries: int = 200) -> int:
-    """A base port with ``n`` consecutive TCP ports free on 127.0.0.1 right now."""
-    rnd = random.Random(os.getpid() ^ time.time_ns())
-    for _ in range(tries):
-        base = rnd.randrange(20000, 60000)
-        socks = []
-        try:
-            for p in range(base, base + n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range found")
-
-
 def _hil(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "hil.cli", *args], capture_output=True,
                           text=True, timeout=timeout, env=ENV, cwd=ROOT)
-
-
-@pytest.fixture(scope="module")
-def rig_run(tmp_path_factory):
-    """A real lockstep ``hil launch`` on unique ports, running while the tests look at it.
-
-    Lockstep runs at ~15-25x real time here, so the run is long in simulated time (so that it
-    is still going during the tests) and is stopped with SIGTERM (by PID) when they are done."""
-    out = tmp_path_factory.mktemp("rig")
-    base = free_base_port()
-    can = f'rig.can={{channel="{unique_udp_channel("status")}", port={free_port()}}}'
-    log = open(out / "launch.out", "wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil.cli", "launch", "figure8", "--quiet", "--duration", "1200",
-         "--out", str(out), "--set", f"rig.zenoh_port={base}", "--set", can],
-        stdout=log, stderr=subprocess.STDOUT, env=ENV, cwd=ROOT)
-    log.close()
-    try:
-        scen = out / "scenario.toml"
-        end = time.monotonic() + 30.0
-        while time.monotonic() < end and not (out / "summary.json").exists():
-            assert proc.poll() is None, (out / "launch.out").read_text()
-            if scen.exists() and any((out / f"{n}.log").exists() for n in NODES):
-                break
-            time.sleep(0.1)
-        assert scen.exists(), "launch did not write scenario.toml"
-        yield SimpleNamespace(proc=proc, out=out, scenario=scen, base=base)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=20.0)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5.0)
 
 
 def _wait_all_live(scenario: Path, timeout: float = 20.0) -> dict:
@@ -105,12 +48,12 @@ def _wait_all_live(scenario: Path, timeout: float = 20.0) -> dict:
     raise AssertionError(f"rig did not come up: {json.dumps(snap, default=str)[:2000]}")
 
 
-def test_status_json_sees_the_running_rig(rig_run):
-    _wait_all_live(rig_run.scenario)
-    r = _hil("status", str(rig_run.scenario), "--json", "--duration", "2")
+def test_status_json_sees_the_running_rig(running_rig):
+    _wait_all_live(running_rig.scenario)
+    r = _hil("status", str(running_rig.scenario), "--json", "--duration", "2")
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads(r.stdout)
-    assert rig_run.proc.poll() is None, "the launch ended before the status window did"
+    assert running_rig.proc.poll() is None, "the launch ended before the status window did"
     assert s["reached"] is True
     assert set(NODES) <= set(s["nodes_alive"])
     for n in NODES:
@@ -135,14 +78,14 @@ def test_status_json_sees_the_running_rig(rig_run):
     assert 0.5 * nav["expected_hz"] < nav["rate_hz"] < 2.0 * nav["expected_hz"]
     assert s["decode_errors"] == 0
     assert all(t["decode_errors"] == 0 for t in topics.values())
-    assert s["endpoints"].split() == [f"tcp/127.0.0.1:{rig_run.base + i}" for i in range(4)]
+    assert s["endpoints"].split() == [f"tcp/127.0.0.1:{running_rig.base + i}" for i in range(4)]
 
 
-def test_status_text_and_function(rig_run):
+def test_status_text_and_function(running_rig):
     from hil.scenario.loader import load_scenario
 
-    _wait_all_live(rig_run.scenario)
-    rig = load_scenario(rig_run.scenario).rig
+    _wait_all_live(running_rig.scenario)
+    rig = load_scenario(running_rig.scenario).rig
     t0 = time.monotonic()
     snap = collect(rig, 1.5)
     assert 1.4 < time.monotonic() - t0 < 10.0
@@ -159,9 +102,9 @@ def test_status_text_and_function(rig_run):
         assert rows[label].split()[-2] == "ok", rows[label]
 
 
-def test_status_watch_refreshes_until_sigint(rig_run):
-    _wait_all_live(rig_run.scenario)
-    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "status", str(rig_run.scenario),
+def test_status_watch_refreshes_until_sigint(running_rig):
+    _wait_all_live(running_rig.scenario)
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "status", str(running_rig.scenario),
                           "--watch", "--json", "--duration", "1"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     got: queue.Queue = queue.Queue()
@@ -179,7 +122,7 @@ def test_status_watch_refreshes_until_sigint(rig_run):
 
 
 def test_status_no_rig_exits_1_quickly():
-    base = free_base_port()
+    base = free_tcp_base(4)
     t0 = time.monotonic()
     r = _hil("status", "--set", f"rig.zenoh_port={base}", "--duration", "1")
     took = time.monotonic() - t0

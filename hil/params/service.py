@@ -19,12 +19,14 @@ from __future__ import annotations
 import getpass
 import os
 import socket
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import msgpack
 
-from hil.params.declarations import ParamTable
 from hil.transport.topics import param_key
+
+if TYPE_CHECKING:  # the client side (hil param) must not load the declarations' cores
+    from hil.params.declarations import ParamTable
 
 PROTO = 1
 

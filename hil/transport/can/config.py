@@ -196,13 +196,6 @@ def unique_udp_channel(seed: object = None) -> str:
     return ipaddress.IPv6Address((0xFF01 << 112) | (0x7079 << 48) | low).compressed
 
 
-def free_port() -> int:
-    """A UDP port free on this host right now (bound to ``::``, port 0, then released)."""
-    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:
-        s.bind(("::", 0))
-        return int(s.getsockname()[1])
-
-
 def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
     """Whether a socketcan bus on ``channel`` can be opened here, and why not."""
     if not hasattr(socket, "AF_CAN"):
