@@ -161,6 +161,23 @@ class ReferencePath:
 
     speed: float
     max_pitch_deg: float
+    # set by the subclass's __post_init__ (object.__setattr__: the subclasses are frozen)
+    _phi_end: float  # φ at the end of the path
+    _const_m: float | None  # constant |P_φ|, or None (set to None by ``_setup`` if not given)
+    # set by ``_setup``
+    _L: float  # arc length, m
+    _T: float  # duration, s
+    _fgrid: np.ndarray  # φ breakpoints of the Gauss–Legendre arc-length table
+    _fS: np.ndarray  # s at those breakpoints
+    _inv_m: float  # 1/|P_φ| (only for a constant |P_φ|)
+    _n: int  # intervals of the uniform s-grid
+    _hs: float  # its spacing L/n, m
+    _inv_hs: float  # n/L
+    _coef_np: np.ndarray | None  # (n, 6) quintic Hermite coefficients of φ(s); None: φ = s/m
+    _coef: list[tuple[float, ...]] | None  # the same as Python floats
+    _psi_nodes_np: np.ndarray  # unwrapped ψ on the s-grid nodes
+    _psi_nodes: list[float]
+    _inverse_error: float  # along-track error of the φ(s) table, m
 
     # ---- to be provided by subclasses -------------------------------------------------------
     def _curve(self, phi: Any, xp: Any) -> tuple[Any, ...]:  # pragma: no cover - abstract
@@ -712,6 +729,13 @@ class WaypointSpline(ReferencePath):
     def __post_init__(self) -> None:
         from scipy.interpolate import BSpline, PPoly, make_interp_spline
 
+        # the piecewise-polynomial tables, set below (not dataclass fields)
+        self._breaks_np: np.ndarray  # piece boundaries (chord-length parameter)
+        self._breaks: list[float]
+        self._npieces: int
+        self._C_np: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # P, P_φ, P_φφ, P_φφφ
+        # per piece, the 12 ascending coefficient tuples of x, y, z and their derivatives
+        self._C: list[tuple[tuple[float, ...], ...]]
         try:
             raw = list(self.waypoints)
         except TypeError:

@@ -36,9 +36,13 @@ def crc15(data: bytes, crc: int = 0) -> int:
     return crc
 
 
-def _stuff_tables() -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, ...], ...]]:
+_Step = tuple[int, int]  # (stuff bits, next state)
+
+
+def _stuff_tables() -> tuple[tuple[tuple[_Step, _Step], ...], tuple[tuple[int, ...], ...]]:
     """The transmitter's stuffing as a state machine over (last bit, run length 0..4):
-    per bit, and per byte (MSB first). An entry is ``stuff bits << 4 | next state``;
+    per bit (a ``_Step`` per state and bit), and per byte (MSB first): ``stuff bits << 4 | next
+    state``;
     state 0 is the start (no bit yet). A run reaching 5 adds a complementary stuff bit,
     which starts the next run (length 1)."""
     def after_bit(state: int, x: int) -> tuple[int, int]:

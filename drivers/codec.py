@@ -35,7 +35,7 @@ import math
 from enum import IntEnum
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import cantools
 from cantools.database.can import Database, Message
@@ -142,7 +142,7 @@ def crc8_j1850(data: bytes, init: int = 0xFF) -> int:
     return crc ^ 0xFF
 
 
-def frame_checksum(arbitration_id: int, data: bytes) -> int:
+def frame_checksum(arbitration_id: int, data: bytes | bytearray) -> int:
     """Checksum byte of a frame: CRC-8 J1850 over id (2 bytes BE) + data bytes 0..6."""
     table = _CRC8_TABLE
     crc = table[0xFF ^ ((arbitration_id >> 8) & 0xFF)]
@@ -162,6 +162,8 @@ def load_database() -> Database:
     global _DB
     if _DB is None:
         db = cantools.database.load_file(str(DBC_PATH), strict=True)
+        if not isinstance(db, Database):  # load_file also reads diagnostics (CDD) files
+            raise CodecError(f"{DBC_PATH}: not a CAN database")
         _check_database(db)
         _DB = db
     return _DB
@@ -399,15 +401,16 @@ class FrameEncoder:
         OR-ed into one int with cantools' own formulas (see ``_compile``), then Counter and
         Checksum. Checks and errors are those of :func:`_to_dbc`, field by field in order."""
         name = layout.name
+        assert layout.enc is not None  # only layouts with a fast plan are packed
         bits = 0
         for (_, f, is_bit, si, lo, hi, offset, scale, mask, shift), value in zip(
-            layout.enc, values  # type: ignore[arg-type]
+            layout.enc, values
         ):
             if is_bit:
                 if value is True:
                     bits |= 1 << shift
                 elif value is not False:
-                    bits |= _to_dbc(name, f, value, saturate) << shift  # type: ignore[operator]
+                    bits |= _to_dbc(name, f, value, saturate) << shift
                 continue
             tv = type(value)
             if (tv is float or (tv is int and -_EXACT_INT <= value <= _EXACT_INT)) and (
@@ -625,7 +628,10 @@ class FrameDecoder:
             signals = _unpack(plan, data, True)
             signals["Counter"] = counter
             return Decoded(layout.name, signals, t)
-        values = layout.message.decode(data, decode_choices=False)
+        # cantools' annotation also admits container lists and choice strings; without
+        # decode_containers / decode_choices it returns a plain dict of numbers
+        values = cast("dict[str, int | float]",
+                      layout.message.decode(data, decode_choices=False))
         signals = {}
         for f in layout.fields:
             v = values[f.name]
@@ -647,7 +653,10 @@ class FrameDecoder:
         if layout is None or len(data) != FRAME_DLC:
             return None
         if layout.dec is None:
-            return layout.name, dict(layout.message.decode(bytes(data), decode_choices=False))
+            # a plain dict of numbers (see decode)
+            values = cast("dict[str, int | float]",
+                          layout.message.decode(bytes(data), decode_choices=False))
+            return layout.name, dict(values)
         signals = _unpack(layout.dec, data, False)
         signals["Counter"] = data[6] >> 4
         signals["Checksum"] = data[7]
@@ -701,6 +710,8 @@ class Ceilings(NamedTuple):
 def wire_field(msg_name: str, sig_name: str) -> tuple[float, float, float]:
     """(ceiling, resolution, SI per DBC unit) of a command field."""
     sig = load_database().get_message_by_name(msg_name).get_signal_by_name(sig_name)
+    if sig.minimum is None or sig.maximum is None:  # the ceiling is the field's DBC range
+        raise CodecError(f"{msg_name}.{sig_name}: the DBC gives no minimum / maximum")
     lo, hi = float(sig.minimum), float(sig.maximum)
     # _SI_PER_DBC is the one place where API units differ from DBC units.
     si = _SI_PER_DBC.get(sig_name, 1.0)

@@ -55,7 +55,7 @@ from typing import Any, Mapping, NamedTuple
 
 from drivers.codec import fin_status_name, mix_fins, unmix_fins
 from drivers.limits import table_kwargs
-from drivers.protocol import Profile, ProtocolConfigError, WireFrame, make_profile
+from drivers.protocol import DeviceCodec, Profile, ProtocolConfigError, WireFrame, make_profile
 from plant.actuators import ActuatorParams, Actuators, lag_rate
 
 __all__ = [
@@ -535,6 +535,7 @@ class DeviceBank:
         t = self._t  # type: ignore[assignment]
         c = self._c
         ext = bool(is_extended_id)
+        codec: DeviceCodec | None
         for codec in self._codecs:
             if codec.claims(arbitration_id, ext):
                 break

@@ -68,7 +68,7 @@ from drivers.limits import (
     limit_thruster,
     table_kwargs,
 )
-from drivers.protocol import Profile, ProtocolConfigError, RxEvent, make_profile
+from drivers.protocol import DriverCodec, Profile, ProtocolConfigError, RxEvent, make_profile
 
 __all__ = [
     "CHANNELS",
@@ -91,6 +91,13 @@ _CHANNEL_BIT = (CHANNEL_BITS["ESC"], CHANNEL_BITS["FIN1"], CHANNEL_BITS["FIN2"],
                 CHANNEL_BITS["FIN3"], CHANNEL_BITS["FIN4"])
 _DEVICES = ("esc", "fin1", "fin2", "fin3", "fin4")
 _LIMIT_BITS = tuple(f for f in Limit if f and f is not Limit.NONFINITE)
+
+
+def _limit_name(bit: Limit) -> str:
+    assert bit.name is not None  # a member of the class (not a combination) has a name
+    return bit.name.lower()
+
+
 _isfinite = math.isfinite
 # A poll within this of a deadline counts as on it: float time grids do not add up exactly
 # (3 * 0.1 != 0.3), and a shell polling on its own grid must not miss a slot by 1e-17 s.
@@ -446,6 +453,9 @@ class ActuatorDriver:
         self._fallback = next((k for k in codecs if k.name == "dbc"), None)
         self._foreign = 0
         we, wf = self._esc_codec.wire(), self._fin_codec.wire()
+        # each codec carries its devices: the ESC's has the ESC fields, the fins' the fin ones
+        assert we.n_max is not None and we.n_resolution is not None
+        assert wf.delta_max is not None and wf.delta_resolution is not None
         ceil = Ceilings(we.n_max, wf.delta_max, we.n_resolution, wf.delta_resolution)
         self._ceil = ceil
         self._qn = self._esc_codec.quantize_n
@@ -457,7 +467,8 @@ class ActuatorDriver:
         self._apply_config(config)
 
         n0, s0, r0 = (0.0, 0.0, 0.0) if initial is None else (float(v) for v in initial)
-        fins0 = tuple(a * s0 + b * r0 for a, b in self._cfg.fin_mix)
+        f1, f2, f3, f4 = (a * s0 + b * r0 for a, b in self._cfg.fin_mix)  # 4 rows (_check_mix)
+        fins0 = (f1, f2, f3, f4)
         self._th = ThrusterState(n0, None, None, 0 if n0 == 0 else (1 if n0 > 0 else -1))
         self._fin_st = [ChannelState(a, None) for a in fins0]
         self._out_n = n0
@@ -485,11 +496,11 @@ class ActuatorDriver:
             "watchdog.trips", "watchdog.neutral_commands", "watchdog.recoveries",
             "feedback.accepted", "feedback.rejected", "feedback.ignored",
         ]
-        names += [f"limits.{ch}.{bit.name.lower()}" for ch in CHANNELS for bit in _LIMIT_BITS]
+        names += [f"limits.{ch}.{_limit_name(bit)}" for ch in CHANNELS for bit in _LIMIT_BITS]
         self._c: dict[str, int] = dict.fromkeys(names, 0)
         # per channel: flag value -> counter keys to increment (int lookups, no enum ops)
         self._limit_keys = tuple(
-            {v: tuple(f"limits.{ch}.{bit.name.lower()}" for bit in _LIMIT_BITS if v & bit)
+            {v: tuple(f"limits.{ch}.{_limit_name(bit)}" for bit in _LIMIT_BITS if v & bit)
              for v in range(1, 2 * max(Limit))}
             for ch in CHANNELS
         )
@@ -610,7 +621,7 @@ class ActuatorDriver:
             if reason is None:
                 rs = (_bad_reason(n), _bad_reason(delta_s), _bad_reason(delta_r))
                 reason = next((r for r in rs if r is not None), None)
-                bad = tuple(r is not None for r in rs)
+                bad = (rs[0] is not None, rs[1] is not None, rs[2] is not None)
             if reason is not None:
                 return self._reject(t, reason, bad, seq)
             t, n, delta_s, delta_r = float(t), float(n), float(delta_s), float(delta_r)
@@ -620,7 +631,7 @@ class ActuatorDriver:
                                                    abs(delta_s) > ceil.delta_max,
                                                    abs(delta_r) > ceil.delta_max), seq)
         if self._default_mix:
-            angles = mix_fins(delta_s, delta_r)
+            angles: tuple[float, ...] = mix_fins(delta_s, delta_r)
         else:
             angles = tuple(a * delta_s + b * delta_r for a, b in self._cfg.fin_mix)
             if not all(_isfinite(x) for x in angles):  # the mix overflowed
@@ -813,6 +824,7 @@ class ActuatorDriver:
         if not _isfinite(t):
             raise ValueError(f"receive time must be finite, got {t!r}")
         ext = bool(is_extended_id)
+        cod: DriverCodec | None
         for cod in self._codecs:
             if cod.claims(arbitration_id, ext):
                 break
@@ -872,5 +884,5 @@ class ActuatorDriver:
             if any(k and x is None for k, x in zip(row, a)):
                 out.append(None)
             else:
-                out.append(sum(k * x for k, x in zip(row, a) if k))  # type: ignore[misc]
+                out.append(sum(k * x for k, x in zip(row, a) if k))
         return out[0], out[1]

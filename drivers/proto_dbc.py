@@ -103,6 +103,7 @@ class DbcDriverCodec(DriverCodec):
         if idx is None:
             return _IGNORED
         sig = d.signals
+        values: tuple[float | None, ...]
         if idx == 0:
             values = (sig["RPM"], sig["Current"], sig["Voltage"], sig["Temperature"])
             faults = tuple(sig[k] for k in ESC_FAULT_SIGNALS)

@@ -192,19 +192,21 @@ class _Reassembly:
                 c["incomplete"] += 1  # restarted before it ended
             if len(pend) >= _MAX_PENDING:
                 self._expire(t, force=True)
+            start = t
             frames = [frame]
         else:
             got = pend.pop(key, None)
             if got is None or t - got[0] > _PENDING_TIMEOUT:
                 c["orphan_frame"] += 1
                 return None
+            start = got[0]
             frames = got[1]
             frames.append(frame)
             if len(frames) > 64:  # no message of ours needs that many: garbage
                 c["bad_transfer"] += 1
                 return None
         if not tail & 0x40:  # not the end yet
-            pend[key] = (t if tail & 0x80 else got[0], frames)  # type: ignore[possibly-undefined]
+            pend[key] = (start, frames)
             return "partial"
         tr = Transfer()
         try:
@@ -345,7 +347,7 @@ class DroneCanDriverCodec(DriverCodec):
             return RxEvent("rejected", None, heard)
         if got == "partial":
             return _PARTIAL
-        tr: Transfer = got  # type: ignore[assignment]
+        tr: Transfer = got
         p = tr.payload
         if dtid == DTID["NodeStatus"]:
             self._node[src] = (int(p.health), int(p.vendor_specific_status_code))
@@ -451,7 +453,7 @@ class DroneCanDeviceCodec(DeviceCodec):
             if len(arr) <= cfg.esc_index:
                 c["foreign_index"] += 1
                 return DeviceRx()
-            v = int(arr[cfg.esc_index])
+            v: float = int(arr[cfg.esc_index])
             if dtid == DTID["RawCommand"]:
                 v = v / _RAW_MAX * cfg.raw_full_scale_rpm
             c["accepted"] += 1
@@ -538,7 +540,7 @@ class DroneCanDeviceCodec(DeviceCodec):
         nodes = []
         if 0 in self.devices:
             nodes.append((cfg.esc_node_id, [(0, 0)]))
-        fins = [(k, 3 * (k - 1)) for k in (1, 2, 3, 4) if k in self.devices]
+        fins: list[tuple[int, int]] = [(k, 3 * (k - 1)) for k in (1, 2, 3, 4) if k in self.devices]
         if fins:
             nodes.append((cfg.servo_node_id, fins))
         for node, devs in nodes:

@@ -46,7 +46,7 @@ __all__ = [
     "quantize_toward_zero",
 ]
 
-PROTOCOLS = ("dbc", "dronecan", "vesc")
+
 class ProtocolEntry(NamedTuple):
     """Where a protocol profile lives: its module and the names of its classes in it."""
 

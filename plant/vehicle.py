@@ -165,12 +165,12 @@ def load_vehicle(name_or_path: str | Path = "remus100") -> Vehicle:
     try:
         rb = d["rigid_body"]
         rb_f = _floats(rb, ("length", "diameter", "mass", "g", "buoyancy", "rho"), where)
-        vecs = {}
+        vecs: dict[str, tuple[float, float, float]] = {}
         for k in ("cg", "cb", "inertia"):
             v = rb[k]
             if len(v) != 3 or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in v):
                 raise VehicleError(f"{where}: rigid_body.{k} must be 3 finite numbers")
-            vecs[k] = tuple(float(x) for x in v)
+            vecs[k] = (float(v[0]), float(v[1]), float(v[2]))
         veh = Vehicle(
             name=str(d.get("name", p.stem)), source=str(d.get("source", "")), path=where,
             cg=vecs["cg"], cb=vecs["cb"], inertia=vecs["inertia"], **rb_f,
