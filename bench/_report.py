@@ -10,7 +10,11 @@ import time
 from pathlib import Path
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
-HEADER = "# Benchmarks\n\nWritten by the scripts in `bench/`; each section is replaced when its script runs.\n"
+HEADER = (
+    "# Benchmarks\n\nWritten by the scripts in `bench/`; each section is replaced when its "
+    "script runs. Every percentile (p50, p95, p99) here, in the nodes' diag stats, "
+    "`summary.json` and `hil sweep`'s `points.csv` is `hil.stats.percentile`: linear "
+    "interpolation between the two closest ranks (Hyndman & Fan type 7, numpy's default).\n")
 
 
 def machine() -> str:

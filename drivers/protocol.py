@@ -21,6 +21,7 @@ codec claims is *foreign* and counted. Nothing received raises.
 
 from __future__ import annotations
 
+import abc
 import importlib
 import math
 from dataclasses import dataclass, field
@@ -151,9 +152,10 @@ def quantize_toward_zero(v: float, res: float) -> float:
     return q
 
 
-class DriverCodec:
+class DriverCodec(abc.ABC):
     """The driver side of one protocol, for the devices in ``devices`` (0 ESC, 1..4 fins).
 
+    Abstract: a profile that leaves out a method fails when it is built, not on the bus.
     Stateful (counters, transfer ids, multi-frame reassembly), one per driver. Setpoints
     given to the encoders are already limited and put on the wire grid (:meth:`quantize_n`,
     :meth:`quantize_fin`, rounding toward zero so no value on the wire exceeds a limit)."""
@@ -165,42 +167,51 @@ class DriverCodec:
         self.devices = devices
         self.counters: dict[str, int] = {}
 
+    @abc.abstractmethod
     def wire(self) -> Wire:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def quantize_n(self, n: float) -> float:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def quantize_fin(self, angle: float) -> float:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def encode_esc(self, t: float, n: float) -> list[WireFrame]:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def encode_fins(self, t: float, angles: tuple[float, ...]) -> list[WireFrame]:
         """FIN1..FIN4 setpoints (rad) -> frames."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def encode_heartbeat(self, t: float, state: int, limit_flags: int,
                          limited_channels: int) -> list[WireFrame]:
         """The driver's heartbeat (DriverState value, OR of Limit bits, OR of CHANNEL_BITS)."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def decode(self, t: float, arbitration_id: int, data: bytes,
                is_extended_id: bool) -> RxEvent:
         """One received frame at ``t`` (never raises on any id / payload)."""
-        raise NotImplementedError
+        ...
 
     def rx_counters(self) -> dict[str, int]:
         """Counters to show as ``rx.<key>`` in the driver's counters."""
         return {f"{self.name}.{k}": v for k, v in self.counters.items()}
 
 
-class DeviceCodec:
-    """The device side of one protocol: what emulated devices hear and answer."""
+class DeviceCodec(abc.ABC):
+    """The device side of one protocol: what emulated devices hear and answer (abstract, as
+    :class:`DriverCodec`)."""
 
     name = "?"
 
@@ -208,18 +219,20 @@ class DeviceCodec:
         self.devices = devices
         self.counters: dict[str, int] = {}
 
+    @abc.abstractmethod
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
-        raise NotImplementedError
+        ...
 
     def peek_device(self, arbitration_id: int, is_extended_id: bool) -> int | None:
         """The one device a command frame with this id is for, known without decoding (None:
         not known from the id alone)."""
         return None
 
+    @abc.abstractmethod
     def decode(self, t: float, arbitration_id: int, data: bytes,
                is_extended_id: bool) -> DeviceRx | None:
         """None = rejected or not a command (counted)."""
-        raise NotImplementedError
+        ...
 
     def is_step_mark(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> bool:
         """The frame is the driver's heartbeat (the lockstep end-of-step mark)."""
@@ -229,15 +242,17 @@ class DeviceCodec:
         """A ``counter`` corruption (a repeated counter / transfer id) is possible now."""
         return False
 
+    @abc.abstractmethod
     def esc_status(self, t: float, n: float, current: float, voltage: float,
                    temperature: float, faults: tuple[bool, ...], corrupt: str | None,
                    rng: Any) -> list[WireFrame]:
         """The ESC's status frames; ``corrupt`` None, "checksum" or "counter"."""
-        raise NotImplementedError
+        ...
 
+    @abc.abstractmethod
     def fin_status(self, t: float, index: int, angle: float, faults: tuple[bool, ...],
                    corrupt: str | None, rng: Any) -> list[WireFrame]:
-        raise NotImplementedError
+        ...
 
     def housekeeping(self, t: float, faults: Mapping[int, tuple[bool, ...]],
                      silent: frozenset[int]) -> list[WireFrame]:

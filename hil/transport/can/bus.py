@@ -33,6 +33,7 @@ time). The pure pieces (:func:`frame_bits`, :class:`BusPacer`, :class:`LoadMeter
 
 from __future__ import annotations
 
+import abc
 import math
 import os
 import select
@@ -71,19 +72,26 @@ def open_buses() -> list[CanBus]:
         return list(_OPEN.values())
 
 
-class _Backend:
-    """Transport of one interface: raw send/recv, no pacing, no stats."""
+class Backend(abc.ABC):
+    """Transport of one interface: raw send/recv, no pacing, no stats. Abstract: a back-end
+    that leaves out a method fails when it is built."""
 
-    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None: ...
+    skipped = 0  # received datagrams/frames that were not classic data frames
 
-    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None: ...
+    @abc.abstractmethod
+    def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        """Put one frame on the bus (raises OSError/can.CanError on a transport failure)."""
+
+    @abc.abstractmethod
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
+        """The next classic data frame, or None after ``timeout`` s."""
 
     def fileno(self) -> int:
         return -1
 
-    def close(self) -> None: ...
-
-    skipped = 0  # received datagrams/frames that were not classic data frames
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the transport (called once)."""
 
 
 def _raise_rcvbuf(sock: socket.socket) -> None:
@@ -124,7 +132,7 @@ def _drop_own_port(sock: socket.socket, port: int) -> Any:
     return code
 
 
-class _PythonCanBackend(_Backend):
+class _PythonCanBackend(Backend):
     """virtual and socketcan: python-can's own bus does everything."""
 
     def __init__(self, bus: Any) -> None:
@@ -159,7 +167,7 @@ class _PythonCanBackend(_Backend):
         self._bus.shutdown()
 
 
-class _UdpBackend(_Backend):
+class _UdpBackend(Backend):
     """python-can udp_multicast (socket set-up, group join, wire format) plus a send socket
     of our own, so our own looped-back frames can be recognised by source port."""
 
@@ -247,7 +255,7 @@ class CanBus:
     def __init__(
         self,
         config: BusConfig,
-        backend: _Backend,
+        backend: Backend,
         *,
         clock: Callable[[], float] | None = None,
         sleep: Callable[[float], None] | None = None,
@@ -383,6 +391,38 @@ class CanBus:
                 f"{' closed' if self._closed else ''}>")
 
 
+def _open_udp_multicast(cfg: BusConfig, can: Any) -> Backend:
+    return _UdpBackend(cfg)
+
+
+def _open_virtual(cfg: BusConfig, can: Any) -> Backend:
+    return _PythonCanBackend(can.Bus(interface="virtual", channel=cfg.channel,
+                                     receive_own_messages=cfg.receive_own_messages))
+
+
+def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
+    ok, reason = socketcan_available(cfg.channel)
+    if not ok:
+        raise BusUnavailable(f"socketcan {cfg.channel}: {reason}")
+    try:
+        bus = can.Bus(interface="socketcan", channel=cfg.channel, fd=False,
+                      receive_own_messages=cfg.receive_own_messages)
+    except (can.CanError, OSError) as e:
+        raise BusUnavailable(f"cannot open socketcan {cfg.channel}: {e}") from e
+    # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
+    # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
+    _raise_rcvbuf(bus.socket)
+    return _PythonCanBackend(bus)
+
+
+# interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory
+BACKENDS: dict[str, Callable[[BusConfig, Any], Backend]] = {
+    "udp_multicast": _open_udp_multicast,
+    "virtual": _open_virtual,
+    "socketcan": _open_socketcan,
+}
+
+
 def open_bus(
     cfg: BusConfig | Mapping[str, Any],
     *,
@@ -399,24 +439,6 @@ def open_bus(
         import can
     except ImportError as e:  # pragma: no cover - a dependency of the project
         raise BusUnavailable(f"python-can is not installed: {e}") from e
-    backend: _Backend
-    if cfg.interface == "udp_multicast":
-        backend = _UdpBackend(cfg)
-    elif cfg.interface == "virtual":
-        backend = _PythonCanBackend(can.Bus(interface="virtual", channel=cfg.channel,
-                                            receive_own_messages=cfg.receive_own_messages))
-    else:
-        ok, reason = socketcan_available(cfg.channel)
-        if not ok:
-            raise BusUnavailable(f"socketcan {cfg.channel}: {reason}")
-        try:
-            bus = can.Bus(interface="socketcan", channel=cfg.channel, fd=False,
-                          receive_own_messages=cfg.receive_own_messages)
-        except (can.CanError, OSError) as e:
-            raise BusUnavailable(f"cannot open socketcan {cfg.channel}: {e}") from e
-        # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
-        # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
-        _raise_rcvbuf(bus.socket)
-        backend = _PythonCanBackend(bus)
+    backend = BACKENDS[cfg.interface](cfg, can)
     return CanBus(cfg, backend, clock=clock, sleep=sleep, capture=capture,
                   load_window=load_window)
