@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import multiprocessing
 import random
 import re
 import select
@@ -23,9 +22,10 @@ import uuid
 
 import numpy as np
 import pytest
+from can_suite import BackendSuite, every_frame_type, recv_n, traffic
 
 from drivers.bustiming import LoadMeter, crc15, frame_bits
-from drivers.codec import FrameDecoder, FrameEncoder, load_database
+from drivers.codec import FrameEncoder
 from hil.cli import can as can_cli
 from hil.cli import main as hil_main
 from hil.testing import free_udp_port
@@ -33,7 +33,6 @@ from hil.transport.can.bus import open_bus, open_buses
 from hil.transport.can.capture import CaptureWriter, read_capture
 from hil.transport.can.config import (
     DEFAULT_CHANNEL,
-    BusClosedError,
     BusConfig,
     BusConfigError,
     BusUnavailable,
@@ -41,10 +40,6 @@ from hil.transport.can.config import (
     socketcan_available,
     unique_udp_channel,
 )
-
-DB = load_database()
-ALL_MESSAGES = {m.name for m in DB.messages}
-
 
 # ----------------------------------------------------------------------------- leak check
 
@@ -57,16 +52,8 @@ def _leaked(before: set[int]) -> list:
     return [b for b in open_buses() if id(b) not in before]
 
 
-@pytest.fixture(autouse=True)
-def no_leaked_buses():
-    """Fails a test that leaves a bus open (and closes it, so the next test starts clean)."""
-    before = _open_ids()
-    yield
-    leaked = _leaked(before)
-    for b in leaked:
-        b.close()
-    if leaked:
-        pytest.fail(f"test left {len(leaked)} bus(es) open: {leaked}")
+# A test that leaves a bus open fails: tests/conftest.py's autouse check (this one tests the
+# registry it reads).
 
 
 def test_leak_check_sees_an_unclosed_bus():
@@ -80,41 +67,6 @@ def test_leak_check_sees_an_unclosed_bus():
 
 
 # ----------------------------------------------------------------------------- helpers
-
-
-def _every_frame_type(enc: FrameEncoder, i: int = 0) -> list[tuple[int, bytes]]:
-    """One frame of each DBC message (11), values varying with ``i``."""
-    x = (i % 50) / 50.0
-    out = [enc.encode_esc_command(1000.0 * x - 200.0, i % 2 == 0)]
-    out += [enc.encode_fin_command(k, 0.2 * x - 0.05 * k, True) for k in (1, 2, 3, 4)]
-    out.append(enc.encode_esc_status(900.0 * x, 2.5, 24.0 + x, 31.0, stall=i % 3 == 0))
-    out += [enc.encode_fin_status(k, -0.1 * x, overload=k == 2) for k in (1, 2, 3, 4)]
-    out.append(enc.encode_heartbeat("active", 3, 5))
-    return out
-
-
-def _traffic(n: int) -> list[tuple[int, bytes]]:
-    """``n`` realistic 8-byte frames, deterministic (the sender process rebuilds the same)."""
-    enc = FrameEncoder()
-    out: list[tuple[int, bytes]] = []
-    i = 0
-    while len(out) < n:
-        out += _every_frame_type(enc, i)
-        i += 1
-    return out[:n]
-
-
-def _recv_n(bus, n: int, timeout: float) -> list[Frame]:
-    got: list[Frame] = []
-    deadline = time.monotonic() + timeout
-    while len(got) < n:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            break
-        f = bus.recv(min(left, 0.5))
-        if f is not None:
-            got.append(f)
-    return got
 
 
 class FakeClock:
@@ -173,98 +125,9 @@ def make_bus(bus_cfg, request):
     return make
 
 
-def _sender_process(cfg: dict, n: int) -> None:
-    # Runs in a spawned process: the driver side, paced at the configured bitrate.
-    with open_bus(BusConfig.from_dict(cfg)) as bus:
-        for ident, data in _traffic(n):
-            bus.send(ident, data)
-
-
-class TestBackend:
-    """The same behaviour on every back-end."""
-
-    def test_round_trip_every_dbc_frame(self, make_bus):
-        tx, rx = make_bus(), make_bus()
-        sent = _every_frame_type(FrameEncoder())
-        for ident, data in sent:
-            assert math.isfinite(tx.send(ident, data))
-        got = _recv_n(rx, len(sent), timeout=5.0)
-        assert [(f.arbitration_id, f.data, f.is_extended_id) for f in got] == [
-            (i, d, False) for i, d in sent]
-        via_bus, local = FrameDecoder(), FrameDecoder()
-        decoded = [via_bus.decode(f.arbitration_id, f.data, 1.0) for f in got]
-        assert decoded == [local.decode(i, d, 1.0) for i, d in sent]
-        assert {d.name for d in decoded} == ALL_MESSAGES
-        assert via_bus.counters["accepted"] == len(ALL_MESSAGES)
-        assert rx.stats()["frames_received"] == len(sent) == tx.stats()["frames_sent"]
-
-    def test_own_frames_are_not_received(self, make_bus):
-        tx, rx = make_bus(), make_bus()
-        tx.send(0x100, b"\x01\x02")
-        assert rx.recv(2.0) is not None
-        assert tx.recv(0.05) is None
-
-    def test_order_preserved(self, make_bus):
-        tx, rx = make_bus(), make_bus()
-        sent = _traffic(300)
-        for ident, data in sent:
-            tx.send(ident, data)
-        got = _recv_n(rx, len(sent), timeout=5.0)
-        assert [(f.arbitration_id, f.data) for f in got] == sent
-        assert all(a.t <= b.t for a, b in zip(got, got[1:]))
-
-    def test_garbage_frames_are_counted_not_raised(self, make_bus):
-        tx, rx = make_bus(), make_bus()
-        rng = random.Random(7)
-        n = 200
-        for _ in range(n):
-            ext = rng.random() < 0.2
-            ident = rng.randrange(0x20000000 if ext else 0x800)
-            tx.send(ident, rng.randbytes(rng.randrange(9)), ext)
-        got = _recv_n(rx, n, timeout=5.0)
-        assert len(got) == n
-        dec = FrameDecoder()
-        for f in got:
-            dec.decode(f.arbitration_id, f.data, f.t, f.is_extended_id)
-        c = dec.counters
-        assert c["unknown_id"] + c["bad_dlc"] + c["bad_checksum"] + c["bad_counter"] \
-            + c["accepted"] == n
-        assert c["unknown_id"] > 0
-
-    def test_close_twice_and_closed_use(self, make_bus):
-        bus = make_bus()
-        with bus as b:
-            assert b is bus and not bus.closed
-        assert bus.closed
-        bus.close()
-        with pytest.raises(BusClosedError):
-            bus.send(0x100, b"")
-        with pytest.raises(BusClosedError):
-            bus.recv(0)
-        assert bus.fileno() == -1
-
-    def test_2000_paced_frames_from_another_process_no_loss(self, bus_cfg, make_bus):
-        if bus_cfg.interface == "virtual":
-            pytest.skip("the virtual bus is in-process only")
-        n = 2000
-        rx = make_bus()
-        ctx = multiprocessing.get_context("spawn")
-        proc = ctx.Process(target=_sender_process, args=(bus_cfg.as_dict(), n), daemon=True)
-        proc.start()
-        try:
-            got = _recv_n(rx, n, timeout=20.0)
-            proc.join(10.0)
-        finally:
-            if proc.is_alive():
-                proc.kill()
-                proc.join(5.0)
-        assert proc.exitcode == 0
-        assert len(got) == n, f"lost {n - len(got)} of {n} frames"
-        assert [(f.arbitration_id, f.data) for f in got] == _traffic(n)
-        dec = FrameDecoder()
-        for f in got:
-            dec.decode(f.arbitration_id, f.data, f.t)
-        assert dec.counters["accepted"] == n and dec.counters["counter_gap"] == 0
+class TestBackend(BackendSuite):
+    """The same behaviour on every back-end: the suite of tests/can_suite.py (test_vm.py runs
+    it against broken socketcan shells too)."""
 
 
 def test_send_error_is_counted_not_raised():
@@ -392,7 +255,7 @@ def test_frame_bits_matches_reference_and_bounds():
         base, stuffable = (67, 54) if ext else (47, 34)
         # Worst case (Tindell): floor((stuffable + 8n - 1) / 4) stuff bits.
         assert base + 8 * n <= bits <= base + 8 * n + (stuffable + 8 * n - 1) // 4
-    for ident, data in _every_frame_type(FrameEncoder()):
+    for ident, data in every_frame_type(FrameEncoder()):
         assert frame_bits(ident, data) == len(_reference_bits(ident, data, False)) + 13
 
 
@@ -407,7 +270,7 @@ def test_frame_bits_rejects_bad_frames():
 
 def test_pacing_takes_at_least_the_bus_time():
     rate = 125_000
-    frames = _traffic(200)
+    frames = traffic(200)
     with open_bus(_virtual_cfg(bitrate=rate)) as bus:
         t = [bus.send(i, d) for i, d in frames]
         load = bus.stats()["load"]
@@ -423,7 +286,7 @@ def test_pacing_takes_at_least_the_bus_time():
 def test_pacing_slots_exact_with_a_stepped_clock():
     clock = FakeClock()
     rate = 125_000
-    frames = _traffic(50)
+    frames = traffic(50)
     with open_bus(_virtual_cfg(bitrate=rate), clock=clock, sleep=clock.sleep) as bus:
         t = np.array([bus.send(i, d) for i, d in frames])
     slots = np.array([frame_bits(i, d) for i, d in frames[:-1]]) / rate
@@ -432,7 +295,7 @@ def test_pacing_slots_exact_with_a_stepped_clock():
 
 def test_load_of_periodic_traffic_stepped_clock():
     clock = FakeClock(tick=0.0)
-    frames = _traffic(3000)
+    frames = traffic(3000)
     period = 0.5e-3  # s
     with open_bus(_virtual_cfg(pace=False), clock=clock) as bus:
         for k, (i, d) in enumerate(frames):
@@ -447,7 +310,7 @@ def test_load_of_periodic_traffic_stepped_clock():
 def test_load_saturates_when_paced_back_to_back():
     clock = FakeClock()
     with open_bus(_virtual_cfg(bitrate=125_000), clock=clock, sleep=clock.sleep) as bus:
-        for i, d in _traffic(1200):  # ~1.1 s of bus time
+        for i, d in traffic(1200):  # ~1.1 s of bus time
             bus.send(i, d)
         np.testing.assert_allclose(bus.stats()["load"], 1.0, atol=0.01)
 
@@ -512,7 +375,7 @@ def test_unique_channels_and_free_ports():
 
 
 def _some_frames() -> list[Frame]:
-    sent = _traffic(22)
+    sent = traffic(22)
     return [Frame(10.0 + 0.01 * k, i, d, False, k % 3 != 0) for k, (i, d) in enumerate(sent)] + [
         Frame(10.5, 0x1ABCDE0, b"\x01\x02", True, True), Frame(10.6, 0x7FF, b"", False, False)]
 
@@ -535,6 +398,7 @@ def test_capture_readable_before_close(tmp_path):
     _same(read_capture(path), frames)
 
 
+@pytest.mark.slow  # a subprocess
 def test_capture_survives_a_killed_process(tmp_path):
     path = tmp_path / "killed.log"
     script = (
@@ -607,7 +471,7 @@ def _lines(text: str) -> list[str]:
 def test_cli_decode_capture(tmp_path, capsys):
     path = tmp_path / "run.log"
     enc = FrameEncoder()
-    good = _every_frame_type(enc)
+    good = every_frame_type(enc)
     bad_id, bad_data = good[0][0], bytes([good[0][1][0] ^ 1]) + good[0][1][1:]
     with CaptureWriter(path) as w:
         for k, (i, d) in enumerate(good):
@@ -627,14 +491,13 @@ def test_cli_decode_capture(tmp_path, capsys):
     assert "ESC_Command RPM_Setpoint" not in capsys.readouterr().out
 
 
-def test_cli_send_and_dump_between_processes(request, capsys):
+@pytest.mark.slow  # a `hil can dump` process
+def test_cli_send_and_dump_between_processes(request, capsys, procs):
     cfg = _udp_cfg(request)
     bus = ["--bus", f"channel={cfg.channel}", "--bus", f"port={cfg.port}"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "hil", "can", "dump", *bus, "--count", "3",
-         "--duration", "20"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    request.addfinalizer(lambda: proc.poll() is None and proc.kill())
-    ready, _, _ = select.select([proc.stderr], [], [], 20.0)
+    proc = procs.hil("can", "dump", *bus, "--count", "3", "--duration", "60",
+                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([proc.stderr], [], [], 60.0)
     assert ready and "listening on udp_multicast" in proc.stderr.readline()
     assert hil_main(["can", "send", "ESC_Command", "RPM_Setpoint=1000", "Enable=1",
                          *bus]) == 0
@@ -642,7 +505,7 @@ def test_cli_send_and_dump_between_processes(request, capsys):
                          "--counter", "3", *bus]) == 0
     assert hil_main(["can", "send", "300#0100000000000000", *bus]) == 0
     assert "300  [8]  01 00 00 00 00 00 00 00  sent" in capsys.readouterr().out
-    out, err = proc.communicate(timeout=20)
+    out, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     lines = _lines(out)
     assert len(lines) == 3
@@ -654,7 +517,7 @@ def test_cli_send_and_dump_between_processes(request, capsys):
 
 def test_cli_replay_keeps_timing(tmp_path, capsys):
     path = tmp_path / "replay.log"
-    frames = [Frame(50.0 + 0.05 * k, i, d) for k, (i, d) in enumerate(_traffic(5))]
+    frames = [Frame(50.0 + 0.05 * k, i, d) for k, (i, d) in enumerate(traffic(5))]
     with CaptureWriter(path, time_offset=0.0) as w:
         for f in frames:
             w.write(f)
@@ -664,7 +527,7 @@ def test_cli_replay_keeps_timing(tmp_path, capsys):
         assert hil_main(["can", "replay", str(path), "--speed", "2", "--bus",
                              "interface=virtual", "--bus", f"channel={cfg.channel}"]) == 0
         elapsed = time.monotonic() - t0
-        got = _recv_n(rx, 5, timeout=2.0)  # the virtual bus queues them meanwhile
+        got = recv_n(rx, 5, timeout=2.0)  # the virtual bus queues them meanwhile
     assert [(f.arbitration_id, f.data) for f in got] == [(f.arbitration_id, f.data)
                                                          for f in frames]
     assert elapsed >= 0.2 / 2  # 0.2 s of capture at speed 2
@@ -712,8 +575,15 @@ def test_udp_own_frames_are_dropped_in_the_kernel():
             a.send(0x100, bytes([i] * 8))
         got = [b.recv(1.0) for _ in range(20)]
         assert [f.data[0] for f in got] == list(range(20))
-        time.sleep(0.05)
-        assert select.select([a._backend._rx], [], [], 0)[0] == []  # nothing queued at all
+        # the event: a frame of b's, sent after b heard all of a's, reaches a's socket; had
+        # a's own datagrams passed the kernel (each one is queued on every member socket of
+        # the group before b can receive it), they would be queued ahead of it
+        b.send(0x200, b"\x07")
+        rx = a._backend._rx
+        assert select.select([rx], [], [], 30.0)[0] == [rx], "b's frame never reached a"
+        _, sender = rx.recvfrom(4096)  # the raw socket: no user-space filter on the way
+        assert sender[1] == b._backend._own_port  # the first datagram queued is b's
+        assert select.select([rx], [], [], 0)[0] == []  # nothing else queued at all
 
 
 def test_capture_log_is_python_cans_format_byte_for_byte(tmp_path):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 import threading
 import time
 
@@ -14,7 +12,7 @@ import pytest
 from drivers.codec import load_database
 from hil.results.rundir import write_scenario
 from hil.scenario.loader import load_scenario
-from hil.testing import isolated_rig
+from hil.testing import isolated_rig, wait_for
 from hil.transport.can.bus import open_bus
 from hil.transport.can.config import BusConfig
 from hil.transport.messages import encode
@@ -44,13 +42,11 @@ def _garbage():
     ]
 
 
-def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path):
+def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path, procs):
     scn = load_scenario("figure8", {"rig": {**isolated_rig(tmp_path.name), "clock": "wall"}})
     f = write_scenario(tmp_path, scn.raw)
-    procs = [subprocess.Popen([sys.executable, "-m", "hil.cli", "node", name, str(f),
-                               "--run-dir", str(tmp_path)],
-                              stdout=open(tmp_path / f"{name}.log", "wb"), stderr=subprocess.STDOUT)
-             for name in ("devices", "driver")]
+    nodes = [procs.hil("node", name, str(f), "--run-dir", str(tmp_path),
+                       log=tmp_path / f"{name}.log") for name in ("devices", "driver")]
     db = load_database()
     esc_id = db.get_message_by_name("ESC_Command").frame_id
     hb_id = db.get_message_by_name("Driver_Heartbeat").frame_id
@@ -67,29 +63,47 @@ def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path):
     th = threading.Thread(target=listen, daemon=True)
     th.start()
     diags = []
+
+    def garbage_counted():
+        """A diag that counts every garbage message (it comes once a second)."""
+        c = diags[-1]["counters"] if diags else {}
+        return (c.get("rx_errors.controller/command", 0) >= 3 * 7
+                and c.get("rejected.nonfinite", 0) >= 3 * 2
+                and c.get("rejected.out_of_range", 0) >= 3 * 2)
+
+    def neutral_heard():
+        """A heartbeat in neutral_watchdog (State 2) on the bus since the garbage began."""
+        for t, arb, data in list(frames):
+            if t >= t_garbage and arb == hb_id and \
+                    db.decode_message(arb, data, decode_choices=False)["State"] == 2:
+                return True
+        return False
+
     try:
         with Participant("controller", scn.rig) as node:  # the test plays the controller
             node.subscribe("driver", "diag", diags.append)
-            assert node.wait_matching("controller", "command", 20.0)
+            assert node.wait_matching("controller", "command", 60.0)
             for k in range(10):  # 1 s of valid commands
                 node.publish("command", {**GOOD, "k": k, "t": 0.1 * k})
-                time.sleep(0.1)
+                time.sleep(0.1)  # a controller's 10 Hz: the driver's watchdog is in real time
             t_garbage = time.monotonic()
             pub = node.publisher("controller", "command")
             for _ in range(3):
                 for p in _garbage():
                     pub.put(p)
+                    # ~0.7 s of garbage, longer than the 0.3 s watchdog: it must not feed it
                     time.sleep(0.02)
-            time.sleep(1.5)  # let a diag come through
+            wait_for(lambda: garbage_counted() and neutral_heard(), 60.0,
+                     "a diag counting the garbage, and neutral_watchdog on the bus")
             t_end = time.monotonic()
-            assert all(p.poll() is None for p in procs), "a node crashed"
+            assert all(p.poll() is None for p in nodes), "a node crashed"
     finally:
         stop.set()
         th.join(timeout=2)
         bus.close()
-        for p in procs:
+        for p in nodes:
             p.terminate()
-        for p in procs:
+        for p in nodes:
             p.wait(timeout=10)
     dec = {}
     for t, arb, data in frames:

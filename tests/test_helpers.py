@@ -109,6 +109,7 @@ def test_reserved_ports_lie_below_the_ephemeral_range_and_never_overlap():
     assert all(20000 <= p < _ephemeral_low() for p in ports)
 
 
+@pytest.mark.slow  # starts a process
 def test_a_block_locked_by_another_process_is_not_handed_out(tmp_path, monkeypatch):
     """Two test runs on one host: the other run's lock file keeps its block."""
     import subprocess

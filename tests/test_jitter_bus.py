@@ -51,7 +51,7 @@ from scipy import stats
 
 from drivers.jitter import JitterConfig, JitterSchedule
 from hil.runtime import sleep_until
-from hil.testing import free_udp_port
+from hil.testing import free_udp_port, wait_for
 from hil.transport.can.bus import open_bus
 from hil.transport.can.config import BusConfig, unique_udp_channel
 
@@ -79,14 +79,15 @@ CASES = {
 }
 STREAMS = (FLOOR, *(cfg for cfg, _ in CASES.values()))
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]  # a spawned receiver process
 
 
 # --------------------------------------------------------------------------- receiver
 
 
-def _receiver(cfg: dict, ready, results, limit: float) -> None:
-    """Spawned: stamp every frame until the END frame (or ``limit`` s), report by queue."""
+def _receiver(cfg: dict, ready, count, results, limit: float) -> None:
+    """Spawned: stamp every frame until the END frame (or ``limit`` s), report by queue;
+    ``count`` is the number of frames stamped so far."""
     rows: list[tuple[int, int, int, float]] = []
     with open_bus(BusConfig.from_dict(cfg)) as bus:
         ready.set()
@@ -99,6 +100,7 @@ def _receiver(cfg: dict, ready, results, limit: float) -> None:
                 break
             stream, seq = _PAYLOAD.unpack(f.data)
             rows.append((stream, seq, f.arbitration_id, f.t))
+            count.value = len(rows)
     results.put(rows)
 
 
@@ -192,15 +194,19 @@ def _run(request) -> list[Stream]:
     streams = [Stream(i, cfg) for i, cfg in enumerate(STREAMS)]
     limit = RUN_LIMIT + 40.0
     ctx = multiprocessing.get_context("spawn")
-    ready, results = ctx.Event(), ctx.Queue()
-    proc = ctx.Process(target=_receiver, args=(bus_cfg.as_dict(), ready, results, limit),
+    ready, count, results = ctx.Event(), ctx.Value("i", 0, lock=False), ctx.Queue()
+    proc = ctx.Process(target=_receiver, args=(bus_cfg.as_dict(), ready, count, results, limit),
                        daemon=True)
     proc.start()
     try:
         assert ready.wait(60.0), "receiver process did not start"
         with open_bus(bus_cfg) as bus:
             _send_all(bus, streams)
-            time.sleep(0.2)  # the last frames arrive
+            sent = sum(s.released.size for s in streams)
+            try:  # the event: the receiver has stamped every frame sent
+                wait_for(lambda: count.value >= sent, 30.0, f"the receiver to get {sent} frames")
+            except AssertionError:
+                pass  # a frame lost on the way: the checks below name it
             for _ in range(3):
                 bus.send(END_ID, b"")
         rows = results.get(timeout=30.0)

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import pytest
 
-from hil.testing import free_udp_port
+from hil.testing import free_udp_port, wait_for
 from hil.transport.can.config import unique_udp_channel
 from hil.transport.topics import NODES
 
@@ -37,6 +37,8 @@ ENV = dict(os.environ, PYTHONUNBUFFERED="1")
 PORT = 7450  # the namespaces are fresh: the rig's default ports are free in them
 SIM_S = 15  # simulated (= wall) seconds the plant runs
 B_NODES = ("controller", "driver", "devices")
+
+pytestmark = pytest.mark.slow  # the rig's four nodes as processes in two namespaces
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
@@ -180,30 +182,40 @@ def test_plant_and_vehicle_in_two_namespaces(netns, tmp_path):
             env=ENV, cwd=ROOT) for ns in (netns.a, netns.b)}
         procs.extend(probes.values())
 
-        # `hil status` inside namespace B, connected to all four (bounded retries while the
-        # nodes start: Python start-up of five processes on two cores takes a few seconds)
+        # `hil status` inside namespace B, connected to all four, run again (each a 2 s
+        # window) until it sees the whole rig: Python start-up of five processes on two cores
+        # takes a few seconds
         status_cmd = ["status", "figure8", "--json", "--duration", "2", *gossip, "--set",
                       f"rig.zenoh.connect/endpoints={json.dumps([plant_ep, *local.values()])}"]
         cmds["status"] = status_cmd
         snap: dict = {}
-        end = time.monotonic() + 25.0
-        while time.monotonic() < end:
+
+        def context() -> str:
+            return json.dumps(snap, indent=1, default=str)[:4000] + "\n" + \
+                "\n".join(_tail(p) for p in logs.values())
+
+        def status_sees_the_rig() -> bool:
             r = subprocess.run(["ip", "netns", "exec", netns.b, sys.executable, "-m", "hil.cli",
-                                *status_cmd], capture_output=True, text=True, timeout=20.0,
+                                *status_cmd], capture_output=True, text=True, timeout=30.0,
                                env=ENV, cwd=ROOT)
             assert r.returncode in (0, 1), r.stderr
-            snap = json.loads(r.stdout)
+            snap.clear()
+            snap.update(json.loads(r.stdout))
             tp = snap["topics"]
             if set(NODES) <= set(snap["nodes_alive"]) and tp["plant/nav"]["rate_hz"] > 5 \
                     and tp["controller/command"]["rate_hz"] > 5 \
                     and tp["driver/feedback"]["rate_hz"] > 0 \
                     and all(snap["nodes"][n]["diag"] for n in NODES):
-                break
-            assert plant.poll() is None, "plant ended before status saw the rig\n" + \
-                "\n".join(_tail(p) for p in logs.values())
-            time.sleep(0.5)
-        ctx = json.dumps(snap, indent=1, default=str)[:4000] + "\n" + \
-            "\n".join(_tail(p) for p in logs.values())
+                return True
+            assert plant.poll() is None, "plant ended before status saw the rig"
+            return False
+
+        try:
+            wait_for(status_sees_the_rig, 60.0, "hil status to see all four nodes and their "
+                     "topics flowing", poll=0.0)
+        except AssertionError as e:
+            raise AssertionError(f"{e}\n{context()}") from None
+        ctx = context()
         tp = snap["topics"]
         assert set(NODES) <= set(snap["nodes_alive"]), ctx
         assert tp["plant/nav"]["rate_hz"] > 5 and not tp["plant/nav"]["stale"], ctx

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import msgpack
@@ -25,7 +26,7 @@ from hil.params.declarations import (
     to_scenario,
 )
 from hil.scenario.loader import ScenarioError, load_scenario
-from hil.testing import as_sets, isolated_rig
+from hil.testing import as_sets, isolated_rig, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -210,14 +211,16 @@ def _client(rig, **kw):
     return ParamClient(scn.rig, **kw)
 
 
-def _wait_service(c, node, timeout=30.0):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        try:
-            return c.get(node)[node]
-        except Exception:
-            time.sleep(0.1)
-    raise AssertionError(f"{node}'s parameter service did not answer")
+def _service(c, node):
+    """``node``'s parameter service's answer to a get, or None while it does not answer."""
+    try:
+        return c.get(node)[node]
+    except Exception:
+        return None
+
+
+def _wait_service(c, node, timeout=60.0):
+    return wait_for(lambda: _service(c, node), timeout, f"{node}'s parameter service to answer")
 
 
 @pytest.fixture(scope="module")
@@ -233,6 +236,7 @@ def controller_node(tmp_path_factory):
         p.wait(timeout=10)
 
 
+@pytest.mark.slow  # a `hil node` process (controller_node)
 def test_two_concurrent_clients_never_mix(controller_node):
     """100 multi-sets each: every reply is an outcome, accepted versions strictly increase,
     the final state is one client's last accepted set, and no event shows mixed values."""
@@ -243,7 +247,14 @@ def test_two_concurrent_clients_never_mix(controller_node):
     replies: dict[str, list[dict]] = {"A": [], "B": []}
     with _client(rig) as watcher:
         sub = watcher.watch(events.append, "controller")
-        time.sleep(0.5)
+        with _client(rig, who="probe") as probe:  # the event: the watch sees a set's event
+            k_y = probe.get("controller")["controller"]["values"]["K_y"]
+
+            def watched():
+                probe.set("controller", {"K_y": k_y})  # a set to the value it has
+                return any(e["who"] == "probe" for e in events)
+
+            wait_for(watched, 60.0, "the watcher to receive parameter events", poll=0.2)
 
         def work(name):
             with _client(rig, who=f"client-{name}") as c:
@@ -255,7 +266,8 @@ def test_two_concurrent_clients_never_mix(controller_node):
             th.start()
         for th in ths:
             th.join(timeout=120)
-        time.sleep(0.5)
+        wait_for(lambda: sum(e["who"].startswith("client-") for e in events) >= 200, 60.0,
+                 "the events of the 200 sets at the watcher")
         final = watcher.get("controller")["controller"]
         sub.undeclare()
     assert all(len(v) == 100 for v in replies.values())
@@ -281,6 +293,7 @@ def test_two_concurrent_clients_never_mix(controller_node):
         assert family(e["values"]) == [e["who"][-1]]  # never K_psi of one, K_r of the other
 
 
+@pytest.mark.slow  # a `hil node` process (controller_node)
 def test_compare_and_set_over_zenoh(controller_node):
     with _client(controller_node) as c:
         v = c.get("controller")["controller"]["version"]
@@ -301,6 +314,7 @@ def test_compare_and_set_over_zenoh(controller_node):
     (b"\x00" * 20000, "exceeds"),
     (None, "needs a msgpack payload"),
 ])
+@pytest.mark.slow  # a `hil node` process (controller_node)
 def test_malformed_sets_are_refused_and_the_node_keeps_serving(controller_node, payload, match):
     import zenoh
 
@@ -327,6 +341,7 @@ def _hil(*args, timeout=60):
                           timeout=timeout)
 
 
+@pytest.mark.slow  # a `hil node` process (controller_node) and `hil param` processes
 def test_cli_set_get_dump_load(controller_node, tmp_path):
     sets = sum((["--set", s] for s in as_sets(controller_node)), [])
     r = _hil("param", "set", "controller", "K_y=0.3", "K_psi=1.2", "K_r=1.8", *sets)
@@ -360,16 +375,44 @@ def as_sets_unused_port():
     return ["--set", f"rig.zenoh_port={isolated_rig('x')['zenoh_port']}", "--timeout", "0.5"]
 
 
-def test_cli_watch_streams_events(controller_node):
+# `hil param watch` as `python -m hil` runs it, announcing on stderr when its subscriber is in
+# place: declared, and a get answered after it over the same link (the node handles a link's
+# messages in order, so it has the subscriber by then); the watch prints nothing until an event.
+_ANNOUNCED_WATCH = """
+import sys
+from hil.cli import main
+from hil.params.client import ParamClient
+
+watch = ParamClient.watch
+
+
+def announced(self, callback, node="*"):
+    sub = watch(self, callback, node)
+    self.get(None if node == "*" else node)
+    print("watching", file=sys.stderr, flush=True)
+    return sub
+
+
+ParamClient.watch = announced
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.slow  # a `hil node` process (controller_node) and `hil param watch`
+def test_cli_watch_streams_events(controller_node, procs):
+    import select
+
     sets = sum((["--set", s] for s in as_sets(controller_node)), [])
-    w = subprocess.Popen([sys.executable, "-m", "hil", "param", "watch", "controller", "--count",
-                          "2", "--json", "--duration", "30", *sets], stdout=subprocess.PIPE,
-                         text=True)
-    time.sleep(2.5)
+    w = procs.start([sys.executable, "-c", _ANNOUNCED_WATCH, "param", "watch", "controller",
+                     "--count", "2", "--json", "--duration", "60", *sets],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready, _, _ = select.select([w.stderr], [], [], 60.0)
+    assert ready and w.stderr.readline().strip() == "watching", "the watch never subscribed"
     with _client(controller_node, who="watch-test") as c:
         c.set("controller", {"hold_steps": 7})
         c.set("controller", {"hold_steps": 0})
-    out, _ = w.communicate(timeout=30)
+    out, err = w.communicate(timeout=60)
+    assert w.returncode == 0, err
     evs = [json.loads(line) for line in out.splitlines()]
     assert [e["outcome"] for e in evs] == ["accepted", "refused"]
     assert evs[0]["new"] == {"hold_steps": 7} and evs[0]["who"] == "watch-test"
@@ -402,7 +445,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
     DURATION = 100.0
 
     rig = isolated_rig(tmp_path.name)
-    # long enough (1001 steps, ~3 s at the rig's lockstep rate) that both sets land mid-run
+    # 1001 steps; the sets land mid-run because the plant is held while they go in (below)
     scn = load_scenario("figure8", {"run": {"duration": DURATION}, "rig": rig})
     steps = int(DURATION / scn.controller.period) + 1
     out: dict = {}
@@ -410,10 +453,17 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
         "res", launch(scn, tmp_path / "live", progress=False)), daemon=True)
     th.start()
     with ParamClient(scn.rig) as c:
-        while _wait_service(c, "plant")["k"] < 60:
-            time.sleep(0.02)
-        bad = c.set("controller", {"K_y": 0.3, "K_r": -1.0})
-        good = c.set("controller", {"K_y": 0.3, "K_psi": 1.2})
+        wait_for(lambda: (_service(c, "plant") or {"k": -1})["k"] >= 60, 60.0,
+                 "the plant at step 60", poll=0.02)
+        # hold the plant (it owns lockstep time) while the two sets go in, so they land
+        # mid-run however fast the lap runs; the other nodes only wait for its next step
+        plant = json.loads((tmp_path / "live" / "pids.json").read_text())["plant"]
+        os.kill(plant, signal.SIGSTOP)
+        try:
+            bad = c.set("controller", {"K_y": 0.3, "K_r": -1.0})
+            good = c.set("controller", {"K_y": 0.3, "K_psi": 1.2})
+        finally:
+            os.kill(plant, signal.SIGCONT)
     th.join(timeout=120)
     res = out["res"]
     assert res.ok, res.summary["nodes"]
@@ -451,7 +501,7 @@ def test_live_set_in_lockstep_equals_the_same_change_scheduled(tmp_path):
 
 
 @pytest.mark.slow
-def test_secure_profile_only_the_tuner_sets(tmp_path):
+def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
     """No credentials: refused connection; read-only user: connected, telemetry flows, every
     parameter query denied; the tuning user sets. The CLI says which of these happened."""
     from hil.params.client import ParamClient
@@ -468,10 +518,9 @@ def test_secure_profile_only_the_tuner_sets(tmp_path):
     scn = load_scenario("figure8", {"rig": rig})
     sets = sum((["--set", s] for s in as_sets(rig)), []) + ["--set", f"rig.secure={sec}"]
     # a wall-clock run, ended by SIGTERM once the checks are done (no race with its end)
-    proc = subprocess.Popen([sys.executable, "-m", "hil", "launch", "figure8", "--clock", "wall",
-                             "--duration", "150", "--quiet", "--no-plots", "--out",
-                             str(tmp_path / "run"), *sets], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = procs.hil("launch", "figure8", "--clock", "wall", "--duration", "150", "--quiet",
+                     "--no-plots", "--out", str(tmp_path / "run"), *sets,
+                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     sets += ["--timeout", "1"]
     from dataclasses import replace
 
@@ -497,7 +546,7 @@ def test_secure_profile_only_the_tuner_sets(tmp_path):
             r = _hil("param", "set", "controller", "K_y=0.31", "--credentials",
                      str(sec / "viewer.credentials"), *sets)
             assert r.returncode == 2 and "NOT ALLOWED" in r.stderr
-            time.sleep(0.5)
+            wait_for(lambda: len(truth) > 3, 60.0, "telemetry at the read-only user")
             sub.undeclare()
         assert len(truth) > 3  # telemetry keeps flowing to the read-only user
         r = _hil("param", "set", "controller", "K_y=0.31", *sets)

@@ -13,7 +13,7 @@ from hil.rig.recorder import read_mcap
 from hil.rig.supervisor import launch
 from hil.scenario.loader import load_scenario
 from hil.sim.runner import run
-from hil.testing import isolated_rig
+from hil.testing import isolated_rig, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -58,24 +58,27 @@ def _wall_launch(tmp_path, duration=20.0):
         "res", launch(scn, tmp_path / "run", progress=False)), daemon=True)
     th.start()
     pid_file = tmp_path / "run" / "pids.json"
-    end = time.monotonic() + 30
-    while not pid_file.exists() and time.monotonic() < end:
-        time.sleep(0.05)
-    return scn, th, out, json.loads(pid_file.read_text())
 
-
-def _wait_sim_time(run_dir, t_sim, timeout=30.0):
-    """Wait until the plant's recording shows simulated time t_sim (the run is going)."""
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        time.sleep(0.2)
+    def pids():
         try:
-            for topic, _, m in read_mcap(run_dir / "run.mcap"):
-                if topic.endswith("plant/truth") and m["t"] >= t_sim:
-                    return True
-        except Exception:
-            pass
-    return False
+            return json.loads(pid_file.read_text())
+        except (OSError, ValueError):  # not there yet, or half written
+            assert th.is_alive(), f"the launch ended without writing pids.json: {out}"
+            return None
+
+    return scn, th, out, wait_for(pids, 60.0, "the launch's pids.json")
+
+
+def _wait_sim_time(run_dir, t_sim, timeout=60.0):
+    """Wait until the plant's recording shows simulated time t_sim (the run is going)."""
+    def reached():
+        try:
+            return any(topic.endswith("plant/truth") and m["t"] >= t_sim
+                       for topic, _, m in read_mcap(run_dir / "run.mcap"))
+        except Exception:  # not there yet, or its last record half written
+            return False
+
+    wait_for(reached, timeout, f"the plant's recording to reach t = {t_sim:g} s", poll=0.2)
 
 
 def _can_after(run_dir, t_unix, name):
@@ -92,7 +95,7 @@ def _signal_mid_run(tmp_path, node, sig):
     end so it can be shut down)."""
     scn, th, out, pids = _wall_launch(tmp_path)
     run_dir = tmp_path / "run"
-    assert _wait_sim_time(run_dir, 3.0)
+    _wait_sim_time(run_dir, 3.0)
     t_sig = time.time()
     os.kill(pids[node], sig)
     try:
@@ -170,7 +173,7 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
 
     scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
     run_dir = tmp_path / "run"
-    assert _wait_sim_time(run_dir, 2.0)
+    _wait_sim_time(run_dir, 2.0)
 
     def nan_message(name):
         vals = {}
@@ -184,13 +187,14 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
     junk = [b"\xc1\xc1", msgpack.packb({"a": 1}), msgpack.packb(["nav", 7, 1.0]), b"\x00" * 70000]
     with Participant("garbage", scn.rig, listen=False) as g:
         pubs = {key: g.publisher(*key) for key in subscribed}
-        time.sleep(0.5)
+        for key in subscribed:  # the event: each key's subscriber is matched (early puts are lost)
+            assert g.wait_matching(*key, 60.0), f"no subscriber of {key} matched"
         for _ in range(20):
             for (node, name), pub in pubs.items():
                 for p in junk:
                     pub.put(p)
                 pub.put(nan_message(MESSAGES[name].name if name in MESSAGES else name))
-            time.sleep(0.1)
+            time.sleep(0.1)  # a round per control period: garbage among 2 s of real traffic
     th.join(timeout=60)
     res = out["res"]
     assert res.ok, res.summary["nodes"]  # no node crashed or hung
@@ -218,7 +222,7 @@ def test_ctrl_c_stops_every_node_and_keeps_the_run(tmp_path):
         cmd += ["--set", s]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        assert _wait_sim_time(tmp_path / "run", 5.0)
+        _wait_sim_time(tmp_path / "run", 5.0)
         p.send_signal(signal.SIGINT)
         out, _ = p.communicate(timeout=30)
     finally:

@@ -11,8 +11,6 @@ from hil.results.rundir import read_summary, read_timeseries
 from hil.scenario.loader import ScenarioError, load_scenario
 from hil.sim.runner import run
 
-pytestmark = pytest.mark.slow
-
 
 def total(summary):
     return summary["table1_rms_m"]["total"]
@@ -23,6 +21,7 @@ def default_run():
     return run(load_scenario("figure8"))
 
 
+@pytest.mark.slow  # a whole lap (188 s)
 def test_default_flight_path_tracks_within_015(default_run):
     s = default_run.summary
     assert not s["diverged"]
@@ -30,6 +29,7 @@ def test_default_flight_path_tracks_within_015(default_run):
     assert total(s) <= 0.15
 
 
+@pytest.mark.slow  # a whole lap
 def test_paper_form_tracks_within_055():
     s = run(load_scenario("figure8-paper")).summary
     assert not s["diverged"] and total(s) <= 0.55
@@ -38,6 +38,7 @@ def test_paper_form_tracks_within_055():
     assert s["table1_rms_m"]["vertical"] > 0.2
 
 
+@pytest.mark.slow  # whole laps
 def test_same_seed_same_numbers_different_seed_different_noise(default_run):
     again = run(load_scenario("figure8"))
     a, b = default_run.summary, again.summary
@@ -49,6 +50,7 @@ def test_same_seed_same_numbers_different_seed_different_noise(default_run):
     assert total(other.summary) != total(a)
 
 
+@pytest.mark.slow  # whole laps, 3 seeds
 def test_noise_filter_ablation_at_true_inertia():
     """Paper's form, m_q and m_r = the true inertia (through the full mass matrix, at the
     reference speed): the paper's beta gives at most 0.6x the rudder chatter of beta = 0, at no
@@ -87,6 +89,7 @@ def _windup_run(anti_windup):
     }))
 
 
+@pytest.mark.slow  # 110 s flown
 def test_anti_windup_keeps_tde_bounded_and_recovers():
     aw, no = _windup_run(True), _windup_run(False)
     t = aw.columns["t"]
@@ -104,6 +107,7 @@ def test_anti_windup_keeps_tde_bounded_and_recovers():
     assert ex_no[late].max() > 1.0 and no.columns["ex"][-1] < -1.0
 
 
+@pytest.mark.slow  # 60 s flown
 def test_dvl_dropouts_hold_and_never_emit_nan():
     r = run(load_scenario("figure8", {"run": {"duration": 60.0}, "sensors": {
         "dvl_dropout_rate": 0.05, "dvl_dropout_mean": 1.0, "dvl_glitch_rate": 0.05}}))
@@ -123,10 +127,12 @@ def _rk4_rate_error(overrides):
     return d.max()
 
 
+@pytest.mark.slow  # whole laps, one at 1 kHz
 def test_default_integrator_within_1cm_of_1khz_closed_loop():
     assert _rk4_rate_error({}) < 0.01
 
 
+@pytest.mark.slow  # 60 s flown twice, once at 1 kHz
 def test_default_integrator_within_1cm_of_1khz_open_loop():
     """Open loop: the controller's gains zeroed out is not open loop, so fly fixed actuators
     by scheduling limits that pin them: thruster at 1300 rpm, fins at their rate limit."""

@@ -11,8 +11,6 @@ from hil.scenario.loader import ScenarioError, load_scenario
 from hil.sim.runner import DRIVER_COLUMNS, run
 from plant.actuators import lag_rate
 
-pytestmark = pytest.mark.slow
-
 DRIVER = {"command_path": "driver"}
 
 
@@ -94,6 +92,7 @@ def test_jitter_is_the_rigs_jitter_and_deterministic():
     assert d.max() < 0.01
 
 
+@pytest.mark.slow  # 40 s flown twice
 def test_device_fault_reaches_the_driver_state():
     """A stuck stern-plane servo (rig.devices): the driver reports ``fault``; the plant flies
     the devices' real outputs, so tracking in depth suffers."""

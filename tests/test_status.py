@@ -33,23 +33,12 @@ def _hil(*args: str, timeout: float = 30.0) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, env=ENV, cwd=ROOT)
 
 
-def _wait_all_live(scenario: Path, timeout: float = 20.0) -> dict:
-    """The rig's nodes start within a few seconds: poll with short windows until all four
-    liveliness tokens are up and the plant is stepping (bounded)."""
-    from hil.scenario.loader import load_scenario
-
-    rig = load_scenario(scenario).rig
-    end = time.monotonic() + timeout
-    snap: dict = {}
-    while time.monotonic() < end:
-        snap = collect(rig, 0.5)
-        if set(NODES) <= set(snap["nodes_alive"]) and snap["topics"]["plant/nav"]["rate_hz"]:
-            return snap
-    raise AssertionError(f"rig did not come up: {json.dumps(snap, default=str)[:2000]}")
+# running_rig (tests/conftest.py) is up before the first test: all four nodes alive and the
+# plant stepping.
 
 
+@pytest.mark.slow  # a `hil launch` (running_rig) and a `hil status` process
 def test_status_json_sees_the_running_rig(running_rig):
-    _wait_all_live(running_rig.scenario)
     r = _hil("status", str(running_rig.scenario), "--json", "--duration", "2")
     assert r.returncode == 0, r.stdout + r.stderr
     s = json.loads(r.stdout)
@@ -81,10 +70,10 @@ def test_status_json_sees_the_running_rig(running_rig):
     assert s["endpoints"].split() == [f"tcp/127.0.0.1:{running_rig.base + i}" for i in range(4)]
 
 
+@pytest.mark.slow  # a `hil launch` (running_rig)
 def test_status_text_and_function(running_rig):
     from hil.scenario.loader import load_scenario
 
-    _wait_all_live(running_rig.scenario)
     rig = load_scenario(running_rig.scenario).rig
     t0 = time.monotonic()
     snap = collect(rig, 1.5)
@@ -102,8 +91,8 @@ def test_status_text_and_function(running_rig):
         assert rows[label].split()[-2] == "ok", rows[label]
 
 
+@pytest.mark.slow  # a `hil launch` (running_rig) and a `hil status --watch` process
 def test_status_watch_refreshes_until_sigint(running_rig):
-    _wait_all_live(running_rig.scenario)
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "status", str(running_rig.scenario),
                           "--watch", "--json", "--duration", "1"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
@@ -121,6 +110,7 @@ def test_status_watch_refreshes_until_sigint(running_rig):
     assert set(NODES) <= set(lines[-1]["nodes_alive"])
 
 
+@pytest.mark.slow  # `hil status` processes
 def test_status_no_rig_exits_1_quickly():
     base = free_tcp_base(4)
     t0 = time.monotonic()
@@ -178,7 +168,7 @@ def test_monitor_bookkeeping_without_zenoh():
     for k in range(20):
         mon._on_sample(_sample("hil/auv1/plant/clock", encode("clock", k=k, t=0.1 * k, dt=0.1,
                                                                 stop=False)))
-        time.sleep(0.01)
+        time.sleep(0.01)  # real time is the subject: a rate and a speed over the wall clock
     mon._on_sample(_sample("hil/auv1/plant/nav", b"\x93garbage"))
     mon._on_sample(_sample("hil/auv1/plant/nav", encode("clock", k=0, t=0.0, dt=0.1,
                                                           stop=False)))  # wrong type

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +24,7 @@ from hil.sim.sweep import (
     point_summary,
     run_task,
 )
-
-pytestmark = pytest.mark.slow
+from hil.testing import wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 JITTER_HIGH = (0.0, 0.1, 0.3)  # s: uniform delay on [0, high] of every CAN frame
@@ -52,6 +50,7 @@ def _rows(out):
     return pq.read_table(out / "runs.parquet").to_pylist()
 
 
+@pytest.mark.slow  # a sweep
 def test_rows_match_single_hil_sim_runs_exactly(jitter_sweep):
     rows = _rows(jitter_sweep)
     assert len(rows) == len(JITTER_HIGH) * SEEDS
@@ -85,6 +84,7 @@ def _task_of(row):
                    tuple(json.loads(row["overrides"])))
 
 
+@pytest.mark.slow  # a sweep
 def test_direct_path_rows_match_fresh_loads(tmp_path):
     """Workers load a grid point's scenario once and give each run its seed; on the direct
     path too the rows are those of fresh single runs, and the seeds differ."""
@@ -100,6 +100,7 @@ def test_direct_path_rows_match_fresh_loads(tmp_path):
         assert r["max_error_m"] == s["max_error_m"]
 
 
+@pytest.mark.slow  # a sweep
 def test_a_row_is_what_hil_sim_prints(jitter_sweep, tmp_path, capsys):
     row = _rows(jitter_sweep)[-1]  # the largest jitter, the last seed
     args = ["sim", "figure8", "--no-plots", "--json", "--out", str(tmp_path / "one")]
@@ -112,6 +113,7 @@ def test_a_row_is_what_hil_sim_prints(jitter_sweep, tmp_path, capsys):
     assert printed["max_error_m"] == row["max_error_m"]
 
 
+@pytest.mark.slow  # a sweep
 def test_tracking_degrades_monotonically_with_jitter(jitter_sweep):
     with open(jitter_sweep / "points.csv") as fh:
         pts = list(csv.DictReader(fh))
@@ -133,6 +135,7 @@ def test_tracking_degrades_monotonically_with_jitter(jitter_sweep):
     assert worse == SEEDS
 
 
+@pytest.mark.slow  # a sweep
 def test_outputs_summary_and_plots(jitter_sweep):
     info = json.loads((jitter_sweep / "sweep.json").read_text())
     assert info["runs_done"] == info["runs_planned"] == info["ok"] == 48
@@ -154,6 +157,7 @@ def test_outputs_summary_and_plots(jitter_sweep):
     assert (jitter_sweep / "scenario.toml").is_file()
 
 
+@pytest.mark.slow  # a sweep
 def test_diverged_and_failed_runs_are_rows_with_their_seed(tmp_path):
     """A start 60 m off the path diverges at once; a jitter table the driver refuses makes
     the run raise. Both are rows, with their seed and reason; the others complete."""
@@ -204,6 +208,7 @@ def test_bad_sweeps_are_one_error_line(argv, match, tmp_path, capsys):
     assert not (tmp_path / "runs.csv").exists()
 
 
+@pytest.mark.slow  # a `hil sweep` process
 def test_ctrl_c_keeps_the_finished_rows(tmp_path):
     """SIGINT to the sweep process (not its workers) mid-sweep: exit 130, the finished rows
     in runs.csv and runs.parquet, sweep.json says interrupted."""
@@ -214,12 +219,9 @@ def test_ctrl_c_keeps_the_finished_rows(tmp_path):
          "--set", "run.duration=10", "--no-plots", "--out", str(out)],
         cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            p = out / "runs.csv"
-            if p.exists() and len(p.read_text().splitlines()) >= 4:  # header + 3 rows
-                break
-            time.sleep(0.05)
+        rows_csv = out / "runs.csv"
+        wait_for(lambda: rows_csv.exists() and len(rows_csv.read_text().splitlines()) >= 4,
+                 120.0, "3 finished rows in runs.csv (header + 3 lines)")
         proc.send_signal(signal.SIGINT)
         stdout, _ = proc.communicate(timeout=30)
     finally:
@@ -268,6 +270,7 @@ def test_prepare_lists_runs_and_seeds_the_jitter_on_the_driver_path_only():
     assert all(t.overrides[-1].startswith("run.seed=") for t in pinned)
 
 
+@pytest.mark.slow  # a sweep
 def test_reseeded_runs_equal_fresh_loads_with_a_jitter_schedule(tmp_path):
     """A scenario file whose schedule changes the jitter mid-run: the worker's reseeded
     scenario (schedule included) gives the rows of fresh single runs."""

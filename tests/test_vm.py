@@ -2,7 +2,8 @@
 
 Three kinds of tests:
 - the pure pieces (modinfo, module order, cpio, init script, QEMU command line, vmlinuz) and the
-  host-side runner with a fake QEMU (timeouts, a hung guest killed by PID): no guest, fast;
+  host-side runner with a fake QEMU (timeouts, a hung guest killed by PID): no guest, fast
+  (those that start a process — sh, a fake QEMU, a pytest — are marked ``slow``);
 - one real guest boot through ``hil vm run``: exit code and output, the sandbox (read-only host
   root, one writable folder, only lo and vcan devices): skipped without a prepared guest
   (failed under ``--vm=require``);
@@ -139,6 +140,7 @@ def test_cpio_newc_round_trip_and_deterministic():
     assert back[3][2] == b"" and back[3][3] == (5, 1)
 
 
+@pytest.mark.slow  # `sh -n` checks the script
 def test_init_script_loads_modules_in_order_and_always_powers_off():
     mods = ["virtio", "9pnet", "9p", "can", "can_dev", "vcan"]
     text = vm.init_script(mods)
@@ -158,6 +160,7 @@ def test_init_script_loads_modules_in_order_and_always_powers_off():
     assert r.returncode == 0, r.stderr  # valid POSIX sh
 
 
+@pytest.mark.slow  # runs the script with sh
 def test_command_script_preserves_arguments_and_env(tmp_path):
     argv = [sys.executable, "-c", "import os, sys; print(sys.argv[1:], os.environ['X_Y'])",
             "a b", "it's", "$HOME", ""]
@@ -286,6 +289,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.slow  # a fake QEMU process
 def test_hung_guest_is_killed_by_pid(tmp_path, monkeypatch):
     pidfile = tmp_path / "pid"
     monkeypatch.setenv("FAKE_QEMU_PID", str(pidfile))
@@ -298,6 +302,7 @@ def test_hung_guest_is_killed_by_pid(tmp_path, monkeypatch):
     assert not _alive(int(pidfile.read_text()))
 
 
+@pytest.mark.slow  # fake QEMU processes
 def test_exit_code_and_output_come_from_the_results_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("FAKE_QEMU_PID", str(tmp_path / "pid"))
     res = tmp_path / "res"
@@ -385,6 +390,7 @@ def _fake_prepared_guest(tmp_path: Path) -> str:
     return f"{bindir}:{os.environ['PATH']}"
 
 
+@pytest.mark.slow  # a pytest process
 def test_plugin_reports_each_guest_test_under_its_own_id(tmp_path):
     r = _pytest_run(tmp_path, PATH=_fake_prepared_guest(tmp_path))
     out = r.stdout
@@ -399,6 +405,7 @@ def test_plugin_reports_each_guest_test_under_its_own_id(tmp_path):
            "6.1.0-0-amd64" in out and "1 failed, 1 passed, 1 skipped" in out
 
 
+@pytest.mark.slow  # pytest processes
 def test_plugin_without_a_guest_skips_or_fails_with_the_reason(tmp_path):
     r = _pytest_run(tmp_path)  # auto, nothing prepared
     assert r.returncode == 0, r.stdout + r.stderr
@@ -418,6 +425,7 @@ def test_plugin_without_a_guest_skips_or_fails_with_the_reason(tmp_path):
 # ----------------------------------------------------------------------------- one real guest
 
 
+@pytest.mark.slow  # boots a QEMU guest
 def test_guest_sandbox_through_hil_vm_run(request, tmp_path, capsys):
     """One boot: exit code and both streams come back; only lo and vcan devices exist; the
     host root is read-only (writes stay in the guest's overlay); the results folder is not."""
@@ -452,8 +460,9 @@ def test_guest_sandbox_through_hil_vm_run(request, tmp_path, capsys):
 @pytest.mark.socketcan
 @pytest.mark.parametrize("mutant", ["wrong_frame_id", "wrong_channel"])
 def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
-    """Mutants of the socketcan shell: the behaviour suite of tests/test_canbus.py must fail."""
-    from test_canbus import TestBackend
+    """Mutants of the socketcan shell: the behaviour suite (tests/can_suite.py, which
+    tests/test_canbus.py runs on every back-end) must fail."""
+    from can_suite import BackendSuite
 
     from hil.transport.can import bus as canbus
 
@@ -463,13 +472,13 @@ def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
         monkeypatch.setattr(canbus._PythonCanBackend, "send",
                             lambda self, i, d, e: send(self, i ^ 0x001, d, e))
         channels = iter(["vcan0", "vcan0"])
-        test = TestBackend().test_round_trip_every_dbc_frame
+        test = BackendSuite().test_round_trip_every_dbc_frame
     else:
         ok, why = canbus.socketcan_available("vcan1")
         if not ok:  # the guest has vcan1; a user's host may not
             pytest.skip(f"needs a second vcan: {why}")
         channels = iter(["vcan1", "vcan0"])  # the sender on another interface
-        test = TestBackend().test_own_frames_are_not_received
+        test = BackendSuite().test_own_frames_are_not_received
 
     def make_bus():
         bus = canbus.open_bus(canbus.BusConfig(interface="socketcan", channel=next(channels)))
@@ -516,6 +525,7 @@ def _settled_neutral(frames: list, ids: dict[str, int], tol: float = 0.02) -> bo
 
 
 @pytest.mark.socketcan
+@pytest.mark.slow  # the driver and the devices as two processes
 def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     """End to end on a real vcan0: the driver and the emulated devices as two processes, the
     test as the controller (Zenoh) and as a listener on the bus. Commands beyond the limits
@@ -525,7 +535,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     from hil.results.rundir import write_scenario
     from hil.scenario.initial import initial_state
     from hil.scenario.loader import load_scenario
-    from hil.testing import free_tcp_base
+    from hil.testing import free_tcp_base, wait_for
     from hil.transport.can.bus import open_bus
     from hil.transport.can.capture import read_capture
     from hil.transport.can.config import BusConfig
@@ -567,20 +577,17 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     try:
         with Participant("controller", scn.rig) as node:
             assert node.wait_matching("controller", "command", 90.0), "driver never subscribed"
-            t0 = time.monotonic()
-            while not any(fr.arbitration_id == ids["ESC_Status"] for _, fr in frames):
-                assert time.monotonic() - t0 < 60.0, "devices never answered"
-                time.sleep(0.1)
+            wait_for(lambda: any(fr.arbitration_id == ids["ESC_Status"] for _, fr in frames),
+                     120.0, "the devices' first ESC_Status on the bus", poll=0.1)
             for k in range(10):  # 1 s of commands beyond every limit, one of them NaN
                 node.publish("command", {**cmd, "k": k, "t": 0.1 * k,
                                          "n": math.nan if k == 5 else cmd["n"]})
+                # a controller's 10 Hz: the thruster ramps at its rate limit in real time
                 time.sleep(0.1)
             # the controller falls silent: watchdog (0.3 s) -> neutral, fins ramp to 0 and
             # the thruster ramps down; wait for that on the bus (the guest's CPU is slow)
-            t0 = time.monotonic()
-            while not _settled_neutral(list(frames), ids):
-                assert time.monotonic() - t0 < 30.0, "no neutral on the bus"
-                time.sleep(0.1)
+            wait_for(lambda: _settled_neutral(list(frames), ids), 90.0,
+                     "neutral on the bus (fins at 0, the thruster ramped down)", poll=0.1)
             assert all(p.is_alive() for p in procs), "a node died"
     finally:
         for p in procs:
