@@ -58,6 +58,27 @@ def recv_n(bus, n: int, timeout: float) -> list[Frame]:
     return got
 
 
+def recv_until_sender_done(bus, n: int, proc, quiet: float = 2.0, limit: float = 180.0
+                           ) -> list[Frame]:
+    """Up to ``n`` frames from a sender process: until all came, or the sender has exited and
+    the bus stayed quiet for ``quiet`` s (what is in flight then is lost). Bounded by ``limit``
+    s, but not paced by it: an emulated or loaded host may take long to start the sender."""
+    got: list[Frame] = []
+    end = time.monotonic() + limit
+    quiet_since: float | None = None
+    while len(got) < n and time.monotonic() < end:
+        f = bus.recv(0.5)
+        if f is not None:
+            got.append(f)
+            quiet_since = None
+        elif not proc.is_alive():
+            now = time.monotonic()
+            quiet_since = now if quiet_since is None else quiet_since
+            if now - quiet_since >= quiet:
+                break
+    return got
+
+
 def sender_process(cfg: dict, n: int) -> None:
     # Runs in a spawned process: the driver side, paced at the configured bitrate.
     with open_bus(BusConfig.from_dict(cfg)) as bus:
@@ -138,7 +159,7 @@ class BackendSuite:
         proc = ctx.Process(target=sender_process, args=(bus_cfg.as_dict(), n), daemon=True)
         proc.start()
         try:
-            got = recv_n(rx, n, timeout=20.0)
+            got = recv_until_sender_done(rx, n, proc)
             proc.join(10.0)
         finally:
             if proc.is_alive():
