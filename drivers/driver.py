@@ -174,7 +174,10 @@ class DriverConfig:
     ``watchdog_timeout``: no valid command for this long -> neutral (3 periods at 10 Hz);
     ``neutral_period``: neutral is re-sent this often while the watchdog holds;
     ``heartbeat_period``: Driver_Heartbeat cadence; ``status_timeout``: device feedback older
-    than this is stale; ``fin_mix``: FIN1..4 rows of (coefficient on δ_s, on δ_r), default the
+    than this is stale; ``max_command_age``: a command whose age (given by the caller: the
+    time since its navigation sample was taken) exceeds this is refused as ``stale_age`` —
+    a stalled driver must not replay the commands queued meanwhile (``inf``: no bound);
+    ``fin_mix``: FIN1..4 rows of (coefficient on δ_s, on δ_r), default the
     codec's mixing. Limits must stay within :func:`hardware_ceilings`.
     """
 
@@ -184,6 +187,7 @@ class DriverConfig:
     heartbeat_period: float = 0.1
     status_timeout: float = 0.5
     neutral_period: float = 0.1
+    max_command_age: float = 0.25  # s: 2.5 control periods
     fin_mix: tuple[tuple[float, float], ...] = DEFAULT_FIN_MIX
 
     def __post_init__(self) -> None:
@@ -206,6 +210,14 @@ class DriverConfig:
             )
         for name in ("watchdog_timeout", "heartbeat_period", "status_timeout", "neutral_period"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        age = self.max_command_age  # inf: no bound (hosts without a shared clock)
+        if not (isinstance(age, Real) and not isinstance(age, bool) and age == math.inf):
+            try:
+                age = _positive("max_command_age", age)
+            except DriverConfigError:
+                raise DriverConfigError(f"max_command_age must be > 0 s or inf, got "
+                                        f"{self.max_command_age!r}") from None
+        object.__setattr__(self, "max_command_age", float(age))
         object.__setattr__(self, "fin_mix", _check_mix(self.fin_mix))
 
     @classmethod
@@ -479,6 +491,7 @@ class ActuatorDriver:
         self._last_valid_t: float | None = None
         self._wd_deadline = math.inf
         self._tripped = False
+        self._stopped = False
         self._next_neutral = math.inf
         self._next_hb: float | None = None
         self._last_seq: int | None = None
@@ -490,10 +503,12 @@ class ActuatorDriver:
             "commands.received", "commands.accepted", "commands.seq_gap",
             "rejected.absent", "rejected.type", "rejected.nonfinite", "rejected.out_of_range",
             "rejected.time",
-            "rejected.stale_seq", "rejected.bad_seq",
+            "rejected.stale_seq", "rejected.bad_seq", "rejected.stale_age", "rejected.bad_age",
+            "rejected.stopped",
             "frames.produced", "frames.command", "frames.neutral", "frames.heartbeat",
             "frames.sent", "frames.dropped_jitter",
             "watchdog.trips", "watchdog.neutral_commands", "watchdog.recoveries",
+            "limiter.resyncs", "stops",
             "feedback.accepted", "feedback.rejected", "feedback.ignored",
         ]
         names += [f"limits.{ch}.{_limit_name(bit)}" for ch in CHANNELS for bit in _LIMIT_BITS]
@@ -599,7 +614,8 @@ class ActuatorDriver:
     # ------------------------------------------------------------------ commands
 
     def command(
-        self, t: float, n: float, delta_s: float, delta_r: float, seq: int | None = None
+        self, t: float, n: float, delta_s: float, delta_r: float, seq: int | None = None,
+        age: float | None = None,
     ) -> CommandResult:
         """One controller command at time ``t`` (s): n rev/min, delta_s / delta_r rad.
 
@@ -607,12 +623,17 @@ class ActuatorDriver:
         ``type`` (not a real number, or a bool), ``nonfinite`` (NaN, inf, an int beyond
         float range, or a custom mix overflowing), ``out_of_range`` (beyond the hardware
         ceilings of the DBC: no controller asks for that, so it is garbage, not a request to
-        limit), ``time`` (bad ``t``), ``stale_seq`` / ``bad_seq`` (see the class docstring).
+        limit), ``time`` (bad ``t``), ``stale_seq`` / ``bad_seq`` (see the class docstring),
+        ``stale_age`` (``age``, s since the command's navigation sample, above
+        ``max_command_age``), ``bad_age`` (``age`` below ``-max_command_age``: from the
+        future), ``stopped`` (after :meth:`stop`).
         Requests within the ceilings but beyond the configured limits are limited, not
         rejected.
         """
         c = self._c
         c["commands.received"] += 1
+        if self._stopped:
+            return self._reject(t, "stopped", (False, False, False), seq)
         if not (type(t) is float and type(n) is float and type(delta_s) is float
                 and type(delta_r) is float and _isfinite(t) and _isfinite(n)
                 and _isfinite(delta_s) and _isfinite(delta_r)):
@@ -636,6 +657,11 @@ class ActuatorDriver:
             angles = tuple(a * delta_s + b * delta_r for a, b in self._cfg.fin_mix)
             if not all(_isfinite(x) for x in angles):  # the mix overflowed
                 return self._reject(t, "nonfinite", (True, True, True), seq)
+        if age is not None:  # garbage is counted as garbage first, then a sound one's age
+            if not age <= self._cfg.max_command_age:  # NaN is too old too
+                return self._reject(t, "stale_age", (False, False, False), seq)
+            if age < -self._cfg.max_command_age:  # stamped in the future: a forged clock
+                return self._reject(t, "bad_age", (False, False, False), seq)
         if seq is not None:
             if isinstance(seq, bool) or not isinstance(seq, int):
                 return self._reject(t, "bad_seq", (False, False, False), seq)
@@ -679,6 +705,9 @@ class ActuatorDriver:
         """Limit, quantize, encode and submit one full set of outputs."""
         cfg = self._cfg
         c = self._c
+        last = self._th.t
+        if last is not None and t - last > self.stall_gap:
+            self._resync(t)
         n_out, f_th, self._th = limit_thruster(n, t, self._th, cfg.thruster)
         n_q = self._qn(n_out)
         frames = self._esc_codec.encode_esc(t, n_q)
@@ -771,6 +800,43 @@ class ActuatorDriver:
         c = self._c
         c["frames.produced"] += n
         c["frames." + kind] += n
+
+    @property
+    def stall_gap(self) -> float:
+        """s without output that only a stalled driver shows: one polled at its deadlines sends
+        at least every ``watchdog_timeout + neutral_period``; and past ``status_timeout`` (the
+        devices' watchdog time) the devices no longer hold the last output."""
+        cfg = self._cfg
+        return max(cfg.watchdog_timeout + cfg.neutral_period, cfg.status_timeout)
+
+    def _resync(self, t: float) -> None:
+        """After a gap in the driver's own output longer than :attr:`stall_gap` (it was
+        stalled: nothing was polled or commanded) the devices have gone to their
+        safe output (0 rev/min, fins 0): the limiter ramps on from there, not from the last
+        output, which the hardware no longer holds. (Not from the last status read: the
+        frames a stalled driver finds queued are as old as the stall.)"""
+        self._th = ThrusterState(0.0, t, t, 0)
+        self._fin_st = [ChannelState(0.0, t) for _ in range(4)]
+        self._c["limiter.resyncs"] += 1
+
+    def stop(self, t: float) -> None:
+        """From ``t`` on, neutral whatever the commands say, as the watchdog sends it (through
+        the limiter, re-sent every ``neutral_period`` by :meth:`poll`): the end of a run, or
+        a lost supervisor. Later commands are refused as ``stopped``."""
+        if self._stopped:
+            return
+        self._stopped = True
+        self._c["stops"] += 1
+        if not self._tripped:
+            self._tripped = True
+            self._neutral(t)
+        self._update_state(t)
+
+    @property
+    def at_neutral(self) -> bool:
+        """Every output on the wire is 0 (rev/min, rad) and no frame waits in the jitter."""
+        return (self._out_n == 0.0 and all(f == 0.0 for f in self._out_fins)
+                and self._sched.next_release() is None)
 
     def _neutral(self, t: float) -> None:
         self._apply(t, 0.0, (0.0, 0.0, 0.0, 0.0), "neutral")

@@ -13,9 +13,13 @@ import threading
 from collections import deque
 from typing import Iterable, Sequence
 
-__all__ = ["percentile", "percentiles", "Samples", "WINDOW"]
+__all__ = ["percentile", "percentiles", "Samples", "WINDOW", "LATENCY_MIN", "LATENCY_MAX"]
 
 WINDOW = 5000  # samples a node keeps per statistic (bounded memory at any rate)
+# a latency between two processes of this host outside these bounds is implausible (a forged
+# or skewed timestamp): counted, not averaged
+LATENCY_MIN = -0.001  # s: monotonic clocks of one host agree; a little for rounding
+LATENCY_MAX = 10.0  # s
 
 
 def percentile(xs: Iterable[float], q: float, *, presorted: bool = False) -> float:
@@ -46,22 +50,34 @@ def percentiles(name: str, xs: Iterable[float], n: int | None = None) -> dict[st
 
 class Samples:
     """The last ``window`` samples of one statistic and the count of all of them: a long run
-    keeps a fixed amount of memory, and its percentiles describe the recent window (thread-safe)."""
+    keeps a fixed amount of memory, and its percentiles describe the recent window (thread-safe).
+    A sample outside ``[lo, hi]`` (or NaN) is implausible: counted, never kept."""
 
-    def __init__(self, window: int = WINDOW) -> None:
+    def __init__(self, window: int = WINDOW, lo: float = -math.inf, hi: float = math.inf
+                 ) -> None:
         self._q: deque[float] = deque(maxlen=window)
         self._lock = threading.Lock()  # added to from Zenoh callbacks, read by the diag timer
+        self.lo, self.hi = lo, hi
         self.count = 0
+        self.implausible = 0
 
-    def add(self, x: float) -> None:
+    def add(self, x: float) -> bool:
+        """Keep ``x`` if plausible; False (and counted) if not."""
         with self._lock:
+            if not self.lo <= x <= self.hi:
+                self.implausible += 1
+                return False
             self._q.append(x)
             self.count += 1
+            return True
 
     def __len__(self) -> int:
         return len(self._q)
 
     def percentiles(self, name: str) -> dict[str, float]:
         with self._lock:
-            xs, n = list(self._q), self.count
-        return percentiles(name, xs, n)
+            xs, n, bad = list(self._q), self.count, self.implausible
+        out = percentiles(name, xs, n)
+        if bad:
+            out[f"{name}.implausible"] = float(bad)
+        return out

@@ -192,6 +192,11 @@ def check_wire(cfg, frames, results, *, jitter):
             v0, t0 = last[fid]
             assert f.t_submit >= t0  # never reordered
             bound = rate[fid] * (f.t_submit - t0) + res[fid] + EPS
+            if f.t_submit - t0 > max(cfg.watchdog_timeout + cfg.neutral_period,
+                                     cfg.status_timeout):
+                # the caller did not poll for longer than a live driver can be silent (a
+                # stall): the limiter restarts from the devices' safe output, 0
+                v0, bound = 0.0, res[fid] + EPS
         else:
             assert t_first is not None and f.t_submit >= t_first
             bound = rate[fid] * (credit[fid] + f.t_submit - t_first) + res[fid] + EPS
@@ -694,3 +699,72 @@ def test_unjittered_heartbeat_leaves_when_produced_commands_still_delayed():
         assert hb.t_release == hb_t
         assert d.counters["frames.heartbeat"] == 1
         assert d.counters["frames.sent"] == len(first + later)
+
+
+# --------------------------------------------------------------------------- stops and stalls
+
+
+def _esc_setpoints(frames):
+    dec = FrameDecoder()
+    out = []
+    for f in frames:
+        if f.arbitration_id == ESC_ID:
+            out.append(dec.dbc_signals(f.arbitration_id, f.data)[1]["RPM_Setpoint"])
+    return out
+
+
+def test_a_command_older_than_max_command_age_is_refused_and_sends_nothing():
+    drv = ActuatorDriver(DriverConfig(max_command_age=0.25))
+    r = drv.command(0.0, 800.0, 0.0, 0.0, seq=0, age=0.01)
+    assert r.accepted
+    drv.poll(0.0)
+    first = drv.outputs
+    r = drv.command(0.1, 1200.0, 0.0, 0.0, seq=1, age=3.0)  # queued behind a 3 s stall
+    assert not r.accepted and r.reason == "stale_age"
+    assert drv.command(0.1, 1200.0, 0.0, 0.0, seq=2, age=math.nan).reason == "stale_age"
+    assert drv.counters["rejected.stale_age"] == 2
+    assert drv.outputs == first  # nothing of them reached the wire: only the heartbeat is due
+    assert [f.kind for f in drv.poll(0.1)] == ["heartbeat"]
+    assert drv.command(0.2, 1200.0, 0.0, 0.0, seq=3, age=0.05).accepted  # fresh: goes on
+
+
+def test_stop_ramps_every_output_to_neutral_through_the_limiter_and_refuses_commands():
+    cfg = DriverConfig(thruster=ThrusterLimits(ndot_max=500.0), watchdog_timeout=10.0)
+    drv = ActuatorDriver(cfg, initial=(1200.0, 0.1, 0.0))
+    t = 0.0
+    drv.command(t, 1200.0, 0.1, 0.0, seq=0)
+    frames = drv.poll(t)
+    drv.stop(0.05)
+    assert drv.state_name == "neutral_watchdog"
+    assert drv.command(0.06, 1200.0, 0.1, 0.0, seq=1).reason == "stopped"
+    t = 0.05
+    while not drv.at_neutral and t < 10.0:
+        frames += drv.poll(t)
+        t = max(drv.next_deadline(), t + 1e-6)
+    rpm = _esc_setpoints(frames)
+    assert drv.at_neutral and rpm[-1] == 0.0 and drv.counters["stops"] == 1
+    assert all(b <= a for a, b in zip(rpm, rpm[1:]))  # down, never up
+    steps = [a - b for a, b in zip(rpm, rpm[1:])]
+    assert max(steps) <= 500.0 * cfg.neutral_period + 0.2  # at the acceleration limit
+    assert 2.3 <= t <= 2.6  # 1200 rpm at 500 rpm/s
+
+
+def test_after_a_stall_the_limiter_ramps_from_the_devices_safe_output():
+    """SIGSTOP of the driver: the ESC's own watchdog stopped the propeller meanwhile. The
+    neutral that follows, and the next command, ramp from 0 rpm — not from the 1,300 rpm the
+    driver last sent (which the ESC would chase at its own rate), and not from a status frame
+    queued since the stall began (it says 1,300 too)."""
+    enc = FrameEncoder()
+    cfg = DriverConfig(thruster=ThrusterLimits(ndot_max=500.0))
+    drv = ActuatorDriver(cfg, initial=(1300.0, 0.0, 0.0))
+    drv.command(0.0, 1300.0, 0.0, 0.0, seq=0)
+    drv.poll(0.0)
+    assert drv.outputs[0] == pytest.approx(1300.0)
+    # 3 s later the driver runs again; the status frames it reads first are the old ones
+    for fid, data in status_frames(enc, rpm=1300.0):
+        drv.on_frame(3.0, fid, data)
+    frames = drv.poll(3.0)  # the watchdog trips: neutral, from the measured state
+    assert drv.counters["watchdog.trips"] == 1 and drv.counters["limiter.resyncs"] == 1
+    assert _esc_setpoints(frames) == [0.0]
+    r = drv.command(3.1, 1300.0, 0.0, 0.0, seq=1)  # a restarted controller
+    assert r.accepted and r.n == pytest.approx(50.0, abs=0.1)  # 500 rpm/s x 0.1 s from 0

@@ -84,7 +84,9 @@ def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path, pro
             node.subscribe("driver", "diag", diags.append)
             assert node.wait_matching("controller", "command", 60.0)
             for k in range(10):  # 1 s of valid commands
-                node.publish("command", {**GOOD, "k": k, "t": 0.1 * k})
+                # stamped like the plant's nav: the driver refuses commands older than 0.25 s
+                node.publish("command", {**GOOD, "k": k, "t": 0.1 * k,
+                                         "t_nav_pub": time.monotonic()})
                 time.sleep(0.1)  # a controller's 10 Hz: the driver's watchdog is in real time
             t_garbage = time.monotonic()
             pub = node.publisher("controller", "command")

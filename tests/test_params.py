@@ -336,6 +336,26 @@ def test_malformed_sets_are_refused_and_the_node_keeps_serving(controller_node, 
         assert bad_op[0]["outcome"] == "refused" and "unknown op" in bad_op[0]["refused"]["*"]
 
 
+@pytest.mark.parametrize("key", ["hil/{v}/**", "hil/{v}/*/controller", "hil/*/param/controller",
+                                 "hil/{v}/param/*", "hil/{v}/param/controller/K_y"])
+@pytest.mark.slow  # a `hil node` process (controller_node)
+def test_a_set_by_any_key_but_the_nodes_own_is_refused(controller_node, key):
+    """A wildcard query reaches the service, but only the node's exact key may set (a viewer
+    changed gains with ``hil/auv1/**?op=set`` this way)."""
+    import zenoh
+
+    with _client(controller_node) as c:
+        before = c.get("controller")["controller"]
+        replies = [msgpack.unpackb(r.ok.payload.to_bytes()) for r in c.node.session.get(
+            key.format(v=c.vehicle) + "?op=set", payload=msgpack.packb(
+                {"values": {"K_y": 0.38}, "who": "wildcard"}), timeout=3.0,
+            consolidation=zenoh.ConsolidationMode.NONE) if r.ok is not None]
+        assert replies and all(r["outcome"] == "refused" and "exactly" in r["refused"]["*"]
+                               for r in replies), replies
+        after = c.get("controller")["controller"]
+        assert after["version"] == before["version"] and after["values"] == before["values"]
+
+
 def _hil(*args, timeout=60):
     return subprocess.run([sys.executable, "-m", "hil", *args], capture_output=True, text=True,
                           timeout=timeout)

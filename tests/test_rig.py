@@ -13,7 +13,7 @@ from hil.rig.recorder import read_mcap
 from hil.rig.supervisor import launch
 from hil.scenario.loader import load_scenario
 from hil.sim.runner import run
-from hil.testing import isolated_rig, wait_for
+from hil.testing import as_sets, isolated_rig, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -141,6 +141,15 @@ def test_wall_rig_sigkill_driver_devices_fall_back_to_their_watchdog(tmp_path):
     assert late and max(late) < 20.0  # spun down to rest on its own
 
 
+def test_wall_rig_sigkill_devices_blames_only_the_devices(tmp_path):
+    """The driver's feedback stops with the devices, but it still answers every command: it
+    is not "hung" (it was, ~1 s after the devices died, by a rule that watched feedback)."""
+    res, run_dir, t_kill = _signal_mid_run(tmp_path, "devices", signal.SIGKILL)
+    assert res.summary["failed_nodes"] == ["devices"], res.summary["nodes"]
+    assert res.nodes["devices"].failed in ("killed by signal 9", "liveliness lost")
+    assert not res.nodes["driver"].failed
+
+
 def test_wall_rig_sigstop_controller_named_hung(tmp_path):
     res, run_dir, t_stop = _signal_mid_run(tmp_path, "controller", signal.SIGSTOP)
     r = res.nodes["controller"]
@@ -265,3 +274,98 @@ def test_summary_has_every_nodes_final_counters_even_for_a_short_lap(tmp_path):
     assert res.summary["node_counters"]["driver"]["commands.accepted"] == steps
     for name in ("plant", "controller", "driver", "devices"):
         assert (tmp_path / "short" / f"{name}-diag.json").is_file()
+
+
+# ---------------------------------------------------------------- the run's last frames
+
+
+def _last(run_dir, name):
+    frames = [(t, m["signals"]) for topic, t, m in read_mcap(run_dir / "run.mcap")
+              if topic == "/can" and m.get("name") == name]
+    return max(frames, key=lambda f: f[0])[1] if frames else None
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "wall"])
+def test_a_clean_run_ends_with_neutral_on_the_bus(tmp_path, clock):
+    """The driver ramps every output to 0 at the limits before it exits, and the devices stop
+    after it (a clean run used to end with the ESC at 1,145.5 rpm, Enable=1, mid-ramp)."""
+    scn = _scn(tmp_path, run={"duration": 8.0}, rig={"clock": clock})
+    res = launch(scn, tmp_path / "run", progress=False)
+    assert res.ok, res.summary["nodes"]
+    esc = _last(tmp_path / "run", "ESC_Command")
+    assert esc is not None and esc["RPM_Setpoint"] == 0.0
+    for i in (1, 2, 3, 4):
+        assert _last(tmp_path / "run", f"FIN{i}_Command")["Angle"] == 0.0
+    counters = res.summary["node_counters"]["driver"]
+    assert counters["stop.neutral_reached"] == 1 and counters["stops"] == 1
+    # the devices were still there to follow the ramp: no watchdog of theirs fired
+    assert _last(tmp_path / "run", "ESC_Status")["Fault_Watchdog"] == 0
+
+
+def _gone(pid):
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return True
+
+
+def test_the_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path, procs):
+    """SIGKILL of `hil launch` used to orphan the nodes (alive 74 s later). Now each node sees
+    its supervisor gone within 0.1 s and stops the normal way: the driver ramps toward
+    neutral for at most 1.5 s, each node writes its final counters."""
+    rig = isolated_rig(tmp_path.name)
+    out = tmp_path / "run"
+    launcher = procs.hil("launch", "figure8", "--clock", "wall", "--duration", "120", "--quiet",
+                         "--no-plots", "--out", str(out),
+                         *sum((["--set", s] for s in as_sets(rig)), []),
+                         log=tmp_path / "launch.log")
+    pids = wait_for(lambda: (out / "pids.json").exists() and json.loads(
+        (out / "pids.json").read_text() or "null"), 60.0, "pids.json")
+    _wait_sim_time(out, 3.0)
+    t_kill = time.monotonic()
+    os.kill(launcher.pid, signal.SIGKILL)
+    try:
+        wait_for(lambda: all(_gone(p) for p in pids.values()), 20.0, "every node to exit")
+        took = time.monotonic() - t_kill
+    finally:
+        for p in pids.values():  # they are ours: if one lingers, end it by its PID
+            if not _gone(p):
+                os.kill(p, signal.SIGKILL)
+    assert took <= 4.0, f"the nodes took {took:.2f} s (target 2 s; 2x for a loaded host)"
+    for name in pids:
+        diag = json.loads((out / f"{name}-diag.json").read_text())
+        assert diag["counters"]["supervisor_lost"] == 1, name
+    drv = json.loads((out / "driver-diag.json").read_text())["counters"]
+    assert drv["stops"] == 1
+    assert drv.get("stop.neutral_reached", 0) + drv.get("stop.neutral_cut_short", 0) == 1
+
+
+def test_a_stalled_driver_does_not_replay_its_backlog(tmp_path):
+    """SIGSTOP of the driver for 3 s: the ESC's watchdog stops the propeller. After SIGCONT the
+    limiter ramps from the devices' safe output, not from its last output (it used to send
+    frames from 1,369 rpm while the ESC was at 0, which then rose at ~2,250 rpm/s). Commands
+    that arrive too old are refused (the core's test shows that; here Zenoh dropped the
+    stalled link's backlog itself)."""
+    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
+    run_dir = tmp_path / "run"
+    _wait_sim_time(run_dir, 4.0)
+    os.kill(pids["driver"], signal.SIGSTOP)
+    time.sleep(3.0)  # the subject: a 3 s stall of the driver
+    t_cont = time.time()
+    os.kill(pids["driver"], signal.SIGCONT)
+    th.join(timeout=90)
+    res = out["res"]
+    ndot = scn.controller.thruster.ndot_max
+    after = _can_after(run_dir, t_cont, "ESC_Command")
+    status = _can_after(run_dir, t_cont - 0.3, "ESC_Status")
+    assert after and status
+    measured = max(s["RPM"] for d, s in status if d < 0.6)  # what the ESC did around the resume
+    first = after[0][1]["RPM_Setpoint"]
+    assert first <= measured + ndot * 0.1 + 1.0, (first, measured)
+    rpm = [s["RPM_Setpoint"] for _, s in after]
+    times = [d for d, _ in after]
+    for (t0, a), (t1, b) in zip(zip(times, rpm), zip(times[1:], rpm[1:])):
+        assert b - a <= ndot * max(t1 - t0, 0.1) + 1.0  # never faster than the limit up
+    drv = res.summary["node_counters"]["driver"]
+    assert drv["limiter.resyncs"] >= 1  # it knew it had been stalled

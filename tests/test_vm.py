@@ -580,7 +580,8 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
             wait_for(lambda: any(fr.arbitration_id == ids["ESC_Status"] for _, fr in frames),
                      120.0, "the devices' first ESC_Status on the bus", poll=0.1)
             for k in range(10):  # 1 s of commands beyond every limit, one of them NaN
-                node.publish("command", {**cmd, "k": k, "t": 0.1 * k,
+                node.publish("command", {**cmd, "k": k, "t": 0.1 * k,  # stamped as the plant
+                                         "t_nav_pub": time.monotonic(),  # stamps nav
                                          "n": math.nan if k == 5 else cmd["n"]})
                 # a controller's 10 Hz: the thruster ramps at its rate limit in real time
                 time.sleep(0.1)

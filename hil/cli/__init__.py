@@ -6,7 +6,13 @@ import argparse
 import json
 from typing import Sequence
 
-from hil.cli.common import _add_zenoh_arguments, _rig_overrides, _with_params_file, dispatch
+from hil.cli.common import (
+    Parser,
+    _add_zenoh_arguments,
+    _rig_overrides,
+    _with_params_file,
+    dispatch,
+)
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -145,7 +151,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil", description="AUV hardware-in-the-loop rig")
+    ap = Parser(prog="hil", description="AUV hardware-in-the-loop rig")
     ap.add_argument("--debug", action="store_true", help="show tracebacks")
     sub = ap.add_subparsers(dest="cmd", required=True)
 

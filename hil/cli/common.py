@@ -5,7 +5,27 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Callable
+from typing import Any, Callable
+
+
+class Parser(argparse.ArgumentParser):
+    """Options anywhere: a command with no subcommands of its own reads its arguments
+    intermixed, so ``hil param set --expect-version 3 controller window=64`` and
+    ``hil param set controller window=64 --expect-version 3`` are the same (plain argparse
+    refuses the first: a ``*`` positional is consumed, empty, before the option). Commands
+    with a ``--``-style remainder (``hil vm run -- CMD``) keep the plain parse."""
+
+    _parsing_intermixed = False
+
+    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+        if self._parsing_intermixed or self._subparsers is not None or any(
+                a.nargs in (argparse.REMAINDER, argparse.PARSER) for a in self._actions):
+            return super().parse_known_args(args, namespace)
+        self._parsing_intermixed = True  # parse_known_intermixed_args calls us back
+        try:
+            return self.parse_known_intermixed_args(args, namespace)
+        finally:
+            self._parsing_intermixed = False
 
 
 class UserError(Exception):

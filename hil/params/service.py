@@ -124,6 +124,12 @@ class ParamServer:
             return {**base, "outcome": "refused", "refused": {
                 "*": f"unknown op {str(op)[:40]!r} (one of {', '.join(OPS)})"}}
         if op == "set":
+            if qk != self.key:  # a set names one node's key exactly: no wildcard ever sets
+                self.node.count("param.wildcard_sets")
+                with self.lock:
+                    version = self.table.version
+                return {**base, "outcome": "refused", "version": version, "refused": {
+                    "*": f"a set must name one node exactly ({self.key}), not {qk[:80]!r}"}}
             return self._set(query, base)
         with self.lock:
             version = self.table.version

@@ -19,7 +19,7 @@ from controller.tde import Command, ControllerParams, initial_memory, step
 from hil.params.declarations import ParamTable, controller_table
 from hil.rig.node import RigNode
 from hil.scenario.initial import initial_state
-from hil.stats import Samples
+from hil.stats import LATENCY_MAX, LATENCY_MIN, Samples
 from plant.sensors import Measurement
 
 __all__ = ["ControllerNode", "run_controller", "APPLIED_WAIT"]
@@ -50,8 +50,10 @@ class ControllerNode(RigNode):
         self.applied_k = -1
         self.last_k = -1  # the last step taken
         self.steps = 0
-        self.reaction = Samples()  # wall clock: nav published -> its command published
-        self.arrival = Samples()  # wall clock: nav published -> received by this node
+        # wall clock: nav published -> its command published
+        self.reaction = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
+        # wall clock: nav published -> received by this node
+        self.arrival = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
 
     # -- parameters: a set lands under the step lock and acts from the next step ----------
     def param_table(self) -> ParamTable:

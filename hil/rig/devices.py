@@ -19,7 +19,9 @@ from hil.scenario.initial import initial_state
 from hil.transport.can.bus import CanBus, open_bus
 from hil.transport.can.config import BusConfig
 
-__all__ = ["DevicesNode", "run_devices"]
+__all__ = ["DevicesNode", "run_devices", "DRAIN_MAX"]
+
+DRAIN_MAX = 2000  # frames taken in one pass (~0.25 s of a 1 Mbit/s bus): the status timers run
 
 
 class DevicesNode(RigNode):
@@ -139,8 +141,11 @@ class DevicesNode(RigNode):
         wait = max(0.0, min(bank.next_deadline() - now, 0.01)) / self.rig.time_scale
         f = self.bus.recv(wait)
         now = clock.now()
-        if f is not None:
-            bank.on_frame(now, f.arbitration_id, f.data, f.is_extended_id)
+        n = 0
+        while f is not None:  # every frame waiting, before the dynamics and status go on: a
+            bank.on_frame(now, f.arbitration_id, f.data, f.is_extended_id)  # burst of junk
+            n += 1  # must not push a genuine command out of the socket buffer
+            f = self.bus.recv(0.0) if n < DRAIN_MAX else None
         bank.advance(now)
         self._send_status(now)
         self.now = now

@@ -27,9 +27,10 @@ from typing import Any, Callable, Protocol
 from drivers.driver import ActuatorDriver
 from hil.params.declarations import ParamTable, driver_table
 from hil.rig.node import RigNode
+from hil.runtime import sleep_until
 from hil.scenario.actuation import driver_config, protocol_profile
 from hil.scenario.initial import initial_state
-from hil.stats import Samples
+from hil.stats import LATENCY_MAX, LATENCY_MIN, Samples
 from hil.transport.can.bus import CanBus, open_bus
 from hil.transport.can.capture import CaptureWriter
 from hil.transport.can.config import BusConfig
@@ -40,6 +41,7 @@ FEEDBACK_PERIOD = 0.02  # s between feedback messages in wall mode (status frame
 COMMAND_WAIT = 0.5  # s of wall time a lockstep tick waits for its command
 STATUS_WAIT = 0.5  # s of wall time a lockstep step waits for the devices' status frames
 STATUS_IDS = frozenset({0, 1, 2, 3, 4})  # devices (ESC, FIN1..4) heard from in a lockstep step
+STOP_BUDGET_ORPHAN = 1.5  # s of neutral ramp when the supervisor is gone (the node exits < 2 s)
 
 
 class DriverNode(RigNode):
@@ -58,8 +60,10 @@ class DriverNode(RigNode):
         self.lock = threading.RLock()  # re-entered by a scheduled parameter set inside a step
         self.next_k = 0  # the first step a parameter set made now acts on
         self.last_fb = -math.inf  # wall: when feedback was last published
-        self.latencies = Samples()  # wall clock: nav published -> first frame of its command
-        self.arrivals = Samples()  # wall clock: nav published -> its command received here
+        # wall clock: nav published -> first frame of its command
+        self.latencies = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
+        # wall clock: nav published -> its command received here
+        self.arrivals = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
         self.bus: CanBus | None = None
         self.capture: CaptureWriter | None = None
         self.stepper: Lockstep | None = None
@@ -109,7 +113,10 @@ class DriverNode(RigNode):
         """The command through the driver core: its frames, and the ``applied`` message
         (published after the frames are on the bus: the bus is the critical path)."""
         drv = self.drv
-        res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"])
+        # wall clock: a command older than max_command_age (a stalled driver's backlog, a
+        # stalled chain) is refused; lockstep commands are timed by the plant's clock
+        age = None if self.lockstep else time.monotonic() - msg["t_nav_pub"]
+        res = drv.command(now, msg["n"], msg["delta_s"], msg["delta_r"], seq=msg["k"], age=age)
         applied = {"k": msg["k"], "t": now, "n": res.n, "delta_s": res.delta_s,
                    "delta_r": res.delta_r, "lim_n": int(res.flags_n), "lim_s": int(res.flags_s),
                    "lim_r": int(res.flags_r), "accepted": res.accepted, "state": drv.state_name}
@@ -176,14 +183,17 @@ class DriverNode(RigNode):
         if self.stepper is not None:
             self.stepper.on_command(msg)
             return
-        # nav published -> its command here (the chain's second hop ends)
-        self.arrivals.add(time.monotonic() - msg["t_nav_pub"])
+        arrived = time.monotonic()
         with self.lock:  # frames leave in the core's order: taken and sent under one lock
             self.apply_scheduled(msg["t"])
             frames, applied = self.apply(self.clock.now(), msg)
             self.next_k = msg["k"] + 1
             self.node.state = self.drv.state_name
-            self.send(frames, msg["t_nav_pub"])
+            # the chain's latencies only from accepted commands (their age is bounded): a
+            # forged or stale timestamp never enters the statistics
+            self.send(frames, msg["t_nav_pub"] if applied["accepted"] else None)
+        if applied["accepted"]:
+            self.arrivals.add(arrived - msg["t_nav_pub"])  # nav published -> its command here
         self.node.publish("applied", applied)
 
     def spin_once(self) -> bool:
@@ -202,6 +212,42 @@ class DriverNode(RigNode):
     def deactivate(self) -> None:
         if self._rx is not None:
             self._rx.join(timeout=1.0)
+        self.neutral_ramp()
+
+    def neutral_budget(self) -> float:
+        """s a stop may take to ramp every output to 0 at the limits (+ two resends)."""
+        cfg = self.drv.config
+        thr, fins = cfg.thruster, cfg.fins
+        return max(thr.n_max / thr.ndot_max, fins.delta_max / fins.rate_max) \
+            + 2 * cfg.neutral_period
+
+    def neutral_ramp(self) -> None:
+        """The run's last frames are neutral: from the end of the run (or a lost supervisor)
+        the driver sends neutral through the limiter until every output is 0 — at most
+        :meth:`neutral_budget` s (STOP_BUDGET_ORPHAN s without a supervisor: the devices'
+        own watchdogs take over from there). Lockstep ramps in simulated time, at once."""
+        drv = self.drv
+        budget = self.neutral_budget()
+        if self.supervisor_lost:
+            budget = min(budget, STOP_BUDGET_ORPHAN)
+        with self.lock:
+            t0 = self.next_k * self.period if self.lockstep else self.clock.now()
+            drv.stop(t0)
+        t = t0
+        while not drv.at_neutral and t - t0 <= budget * (1 if self.lockstep else
+                                                           self.rig.time_scale):
+            with self.lock:
+                frames = drv.poll(t)
+                deadline = drv.next_deadline()
+            self.send(frames)
+            if self.lockstep:
+                t = max(deadline, t + 1e-6)
+            else:
+                sleep_until(self.clock.monotonic_at(min(deadline, t + 0.01)))
+                t = self.clock.now()
+        with self.lock:
+            self.send(drv.poll(t))  # the frames due at the end (a last heartbeat)
+        self.node.count("stop.neutral_reached" if drv.at_neutral else "stop.neutral_cut_short")
 
     def update_diag(self) -> None:
         assert self.bus is not None

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import abc
 import json
+import os
+import threading
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -32,9 +34,11 @@ from hil.runtime import RigClock, install_stop_handlers
 from hil.transport.messages import json_safe
 from hil.transport.participant import Participant
 
-__all__ = ["RigNode", "DIAG_PERIOD"]
+__all__ = ["RigNode", "DIAG_PERIOD", "SUPERVISOR_ENV", "SUPERVISOR_POLL"]
 
 DIAG_PERIOD = 1.0  # s of wall time between two diag messages
+SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"  # set by hil launch for the nodes it starts
+SUPERVISOR_POLL = 0.1  # s between two looks at the supervisor
 
 
 class RigNode(abc.ABC):
@@ -55,6 +59,9 @@ class RigNode(abc.ABC):
         self.schedule = ScheduledSets(scn, self.name)
         self.node: Participant  # set by run(), while the session is open
         self.params: ParamServer
+        # started by a supervisor (hil launch): stop when it is gone, whatever killed it
+        self.supervisor_pid = int(os.environ.get(SUPERVISOR_ENV, "0") or 0)
+        self.supervisor_lost = False
 
     # -- the hooks ----------------------------------------------------------------------
     def configure(self) -> None:
@@ -140,8 +147,22 @@ class RigNode(abc.ABC):
         finally:
             self.cleanup()
 
+    def _watch_supervisor(self) -> None:
+        """A thread: the supervisor's death (our parent changes) stops the node like SIGTERM,
+        within SUPERVISOR_POLL (the nodes run in their own sessions: nothing else tells)."""
+        stop = self.node.stop
+        while not stop.wait(SUPERVISOR_POLL):
+            if os.getppid() != self.supervisor_pid:
+                self.supervisor_lost = True
+                self.node.count("supervisor_lost")
+                self.node.state = "supervisor_lost"
+                stop.set()
+
     def _spin(self) -> int:
         node = self.node
+        if self.supervisor_pid:
+            threading.Thread(target=self._watch_supervisor, name=f"{self.name}-supervisor",
+                             daemon=True).start()
         rc = self.activate()
         if rc is not None:
             node.state = "fault"

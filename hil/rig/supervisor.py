@@ -25,8 +25,10 @@ import numpy as np
 
 from hil.results.metrics import summarize
 from hil.results.rundir import final_diag_path, write_scenario, write_summary, write_timeseries
+from hil.rig.node import SUPERVISOR_ENV
 from hil.rig.recorder import McapRecorder
 from hil.runtime import install_stop_handlers
+from hil.scenario.actuation import driver_config
 from hil.transport.messages import TopicDecoder
 from hil.transport.participant import Participant
 from hil.transport.topics import TOPICS, alive_key, topic
@@ -35,11 +37,14 @@ __all__ = ["launch", "Supervisor", "LaunchResult", "NODE_ORDER"]
 
 NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
 # A node hangs when its output topic goes silent while its input still flows (a node whose
-# input stopped is waiting, not hung). The devices speak only CAN: their diag is the output.
+# input stopped is waiting, not hung). Each rule pairs an output with the input it answers,
+# so a node is never blamed for a dead neighbour: the driver answers every command with
+# ``applied`` (its ``feedback`` stops with the devices, who are then the ones named). The
+# devices speak only CAN: their diag is the output.
 HANG_RULES = {  # node: (output, input or None)
     "plant": ("plant/truth", None),
     "controller": ("controller/command", "plant/nav"),
-    "driver": ("driver/feedback", "devices/diag"),
+    "driver": ("driver/applied", "controller/command"),
     "devices": ("devices/diag", None),
 }
 
@@ -83,6 +88,15 @@ class _Collector:
 
 HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
 FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
+STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
+
+
+def stop_ramp(scn: Any) -> float:
+    """s the driver needs from its last command to neutral on the wire: the watchdog, then
+    the ramp of each output to 0 at the scenario's limits (and a resend of margin)."""
+    cp = scn.controller
+    thr, fins = cp.thruster, cp.fins
+    return max(thr.n_max / thr.ndot_max, fins.delta_max / fins.rate_max) + 0.2
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
@@ -111,6 +125,10 @@ class Supervisor:
         self.to_disk: queue.SimpleQueue = queue.SimpleQueue()
         self.t_launch = time.monotonic()
         self.rec: McapRecorder | None = None
+        # after a failure the run goes on until the failsafe is complete on the wire: the
+        # driver's watchdog and its ramp to neutral (or the devices' watchdog and spin-down)
+        wd = driver_config(scn)[0].watchdog_timeout
+        self.failure_grace = max(FAILURE_GRACE, wd + stop_ramp(scn) + 0.5)
 
     # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
     def on_sample(self, sample: Any) -> None:
@@ -201,7 +219,7 @@ class Supervisor:
             finally:
                 interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
                 self.finished.set()
-                _stop_all(self.procs)
+                _stop_all(self.procs, stop_ramp(self.scn) + 1.0)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
                         self.reports[name].returncode = p.returncode
@@ -234,7 +252,8 @@ class Supervisor:
     def _start_nodes(self, scen_file: Path) -> None:
         """Each node as ``python -m hil.cli node NAME``, in NODE_ORDER (the plant, last,
         waits for the others and for the recorder)."""
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # the nodes stop by themselves when this process is gone (hil.rig.node.RigNode)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid())})
         for name in NODE_ORDER:
             log = open(self.run_dir / f"{name}.log", "wb")
             self.procs[name] = subprocess.Popen(
@@ -248,7 +267,7 @@ class Supervisor:
             {n: p.pid for n, p in self.procs.items()}))
 
     def _supervise(self, stop: threading.Event) -> None:
-        """Until the end of the scenario, a signal, a start-up timeout or FAILURE_GRACE after
+        """Until the end of the scenario, a signal, a start-up timeout or ``failure_grace`` after
         the first failure: exits, hangs, progress."""
         reports, procs, col = self.reports, self.procs, self.col
         last_line = 0.0
@@ -280,7 +299,7 @@ class Supervisor:
             if any(r.failed for r in reports.values()):
                 if t_first_failure is None:
                     t_first_failure = now
-                elif now - t_first_failure > FAILURE_GRACE:
+                elif now - t_first_failure > self.failure_grace:
                     return
             if self.progress and now - last_line > 0.5:
                 last_line = now
@@ -324,22 +343,36 @@ def _record_can(rig: Any, rec: McapRecorder, stop: threading.Event) -> None:
                 rec.write_can(f.arbitration_id, f.data, time.time_ns(), f.is_extended_id)
 
 
-def _stop_all(procs: dict[str, subprocess.Popen]) -> None:
-    """SIGTERM what we started (by PID), then SIGKILL after a grace period."""
-    for p in procs.values():
+def _terminate(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
         if p.poll() is None:
             try:
                 p.send_signal(signal.SIGCONT)  # a SIGSTOPped node must run to handle SIGTERM
                 p.terminate()
             except ProcessLookupError:
                 pass
-    end = time.monotonic() + 5.0
-    for p in procs.values():
+
+
+def _reap(procs: list[subprocess.Popen], grace: float) -> None:
+    end = time.monotonic() + grace
+    for p in procs:
         try:
             p.wait(timeout=max(0.1, end - time.monotonic()))
         except subprocess.TimeoutExpired:
             p.kill()
             p.wait(timeout=5.0)
+
+
+def _stop_all(procs: dict[str, subprocess.Popen], driver_grace: float = STOP_GRACE) -> None:
+    """SIGTERM what we started (by PID), then SIGKILL after a grace period. The driver goes
+    with the upstream nodes and is given ``driver_grace`` to ramp to neutral; the devices
+    stop last, so they follow that ramp (and are not left to their watchdog)."""
+    first = [procs[n] for n in ("plant", "controller", "driver") if n in procs]
+    _terminate(first)
+    _reap(first, max(STOP_GRACE, driver_grace))
+    rest = [p for n, p in procs.items() if n not in ("plant", "controller", "driver")]
+    _terminate(rest)
+    _reap(rest, STOP_GRACE)
 
 
 def _progress(col: _Collector, lock: threading.Lock, wall: float,
