@@ -97,7 +97,14 @@ def test_status_watch_refreshes_until_sigint(running_rig):
                           "--watch", "--json", "--duration", "1"], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     got: queue.Queue = queue.Queue()
-    reader = threading.Thread(target=lambda: [got.put(x) for x in p.stdout], daemon=True)
+    def read_lines() -> None:
+        try:
+            for line in p.stdout:
+                got.put(line)
+        except ValueError:  # closed by communicate() at the end: nothing more to read
+            pass
+
+    reader = threading.Thread(target=read_lines, daemon=True)
     reader.start()
     lines = []
     try:

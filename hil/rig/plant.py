@@ -48,8 +48,9 @@ class PlantNode(RigNode):
     def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
                  wait_for: tuple[str, ...] = PEERS, start_timeout: float = 20.0,
                  wait_recorder: bool = False):
-        """``wait_recorder``: also wait for a subscriber of ``truth`` (the launcher's
-        recorder), so the recording starts with step 0."""
+        """``wait_recorder``: also wait for the launcher's recorder — its ``recorder``
+        liveliness token, declared once it is linked to every node — so the recording starts
+        with step 0 of every topic."""
         super().__init__(scn, run_dir, None)
         self.wait_for, self.start_timeout, self.wait_recorder = wait_for, start_timeout, \
             wait_recorder
@@ -94,19 +95,20 @@ class PlantNode(RigNode):
 
     def activate(self) -> int | None:
         self.node.subscribe("driver", "feedback", self.on_feedback)
-        if not self._wait_peers() or (self.wait_recorder and not self.node.wait_matching(
-                "plant", "truth", self.start_timeout)):
+        if not self._wait_peers(("recorder",) if self.wait_recorder else ()) or (
+                self.wait_recorder and not self.node.wait_matching("plant", "truth",
+                                                                   self.start_timeout)):
             return 3
         self.clock = RigClock(self.rig.time_scale)  # t = 0 is now: the peers are ready
         self.t0_wall = time.monotonic()
         return None
 
-    def _wait_peers(self) -> bool:
-        """Wait until the other nodes' liveliness tokens are up and our topics have
-        subscribers (a put right after the other side subscribed is otherwise lost)."""
+    def _wait_peers(self, extra: tuple[str, ...] = ()) -> bool:
+        """Wait until the other nodes' liveliness tokens (and ``extra`` ones) are up and our
+        topics have subscribers (a put right after the other side subscribed is lost)."""
         node = self.node
         end = time.monotonic() + self.start_timeout
-        need = set(self.wait_for)
+        need = set(self.wait_for) | set(extra)
         while time.monotonic() < end and not node.stop.is_set():
             if need <= node.alive_nodes(1.0):
                 break

@@ -36,6 +36,7 @@ from hil.transport.topics import TOPICS, alive_key, topic
 __all__ = ["launch", "Supervisor", "LaunchResult", "NODE_ORDER"]
 
 NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
+RECORDER = "recorder"  # the launcher's liveliness name once it is linked to every node
 # A node hangs when its output topic goes silent while its input still flows (a node whose
 # input stopped is waiting, not hung). Each rule pairs an output with the input it answers,
 # so a node is never blamed for a dead neighbour: the driver answers every command with
@@ -213,8 +214,11 @@ class Supervisor:
             can_thread = threading.Thread(target=_record_can, args=(rig, self.rec, can_stop),
                                           daemon=True)
             can_thread.start()
+            ready = threading.Thread(target=self._announce_recorder, args=(node,),
+                                     name="recorder-ready", daemon=True)
             try:
                 self._start_nodes(scen_file)
+                ready.start()
                 self._supervise(node.stop)
             finally:
                 interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
@@ -248,6 +252,22 @@ class Supervisor:
         summary["interrupted"] = interrupted
         write_summary(run_dir, summary)
         return LaunchResult(run_dir, summary, self.reports)
+
+    def _announce_recorder(self, node: Participant) -> None:
+        """Once this session is linked to all four nodes (peer links are direct: a node the
+        recorder is not linked to is not recorded), declare the ``recorder`` liveliness
+        token the plant waits for before its first step (``--wait-recorder``). The links come
+        up with each node's listener and Zenoh's connect retry, in any order."""
+        while not self.finished.is_set() and not node.stop.is_set():
+            try:
+                linked = len(list(node.session.info.peers_zid()))
+            except Exception:
+                linked = 0
+            if linked >= len(NODE_ORDER):
+                self._recorder_token = node.session.liveliness().declare_token(
+                    alive_key(self.rig.vehicle, RECORDER))
+                return
+            self.finished.wait(0.02)
 
     def _start_nodes(self, scen_file: Path) -> None:
         """Each node as ``python -m hil.cli node NAME``, in NODE_ORDER (the plant, last,
