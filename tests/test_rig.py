@@ -172,7 +172,7 @@ def test_wall_rig_tracks_like_sim(tmp_path):
         assert 0 <= lat[k]["p50"] <= lat[k]["p99"] <= lat[k]["max"]
 
 
-def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp_path):
+def test_garbage_on_every_subscribed_key_is_refused_and_the_rig_keeps_flying(tmp_path):
     import math as _m
 
     import msgpack
@@ -209,9 +209,12 @@ def test_garbage_on_every_subscribed_key_is_counted_and_the_rig_keeps_flying(tmp
     assert res.ok, res.summary["nodes"]  # no node crashed or hung
     counters = res.summary["node_counters"]
     for (node, name), consumer in subscribed.items():
-        assert counters[consumer][f"rx_errors.{node}/{name}"] >= 20 * len(junk), (node, name)
-    assert counters["driver"]["rejected.nonfinite"] >= 20  # NaN commands: no frame
-    assert counters["plant"]["feedback_nonfinite"] >= 20  # NaN feedback: not integrated
+        # not signed with the run's key: refused at the door, before any decoding
+        # (a node without a key decodes and counts garbage itself: test_driver_node.py)
+        refused = counters[consumer][f"auth.rejected.{node}/{name}"]
+        assert refused >= 20 * (len(junk) + 1), (node, name)
+        assert counters[consumer].get(f"rx_errors.{node}/{name}", 0) == 0, (node, name)
+    assert counters["driver"].get("rejected.nonfinite", 0) == 0  # no NaN reached the core
     # the vehicle kept tracking: garbage never reached the actuators
     assert res.summary["table1_rms_m"]["total"] < 0.3
 
@@ -369,3 +372,42 @@ def test_a_stalled_driver_does_not_replay_its_backlog(tmp_path):
         assert b - a <= ndot * max(t1 - t0, 0.1) + 1.0  # never faster than the limit up
     drv = res.summary["node_counters"]["driver"]
     assert drv["limiter.resyncs"] >= 1  # it knew it had been stalled
+
+
+def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
+    """A local process that connects to the driver's endpoint and publishes commands — 50 at
+    10 Hz, with huge step numbers — used to take over (the genuine ones then failed as
+    stale_seq). Unsigned, they are refused and recorded with why; the lockstep lap is the
+    same, to the bit, as one without them."""
+    from hil.transport.messages import encode
+    from hil.transport.participant import Participant
+
+    clean = launch(_scn(tmp_path / "c", run={"duration": 20.0}), tmp_path / "clean",
+                   progress=False)
+    scn = _scn(tmp_path, run={"duration": 20.0})
+    out = {}
+    th = threading.Thread(target=lambda: out.setdefault(
+        "res", launch(scn, tmp_path / "run", progress=False)), daemon=True)
+    th.start()
+    _wait_sim_time(tmp_path / "run", 1.0)
+    forged = {"k": 10 ** 9, "t": 0.0, "n": 1500.0, "delta_s": 0.2, "delta_r": 0.2,
+              "ex": 0.0, "ey": 0.0, "ez": 0.0, "h_u": 0.0, "h_q": 0.0, "h_r": 0.0, "hf_u": 0.0,
+              "hf_q": 0.0, "hf_r": 0.0, "tau_u": 0.0, "tau_q": 0.0, "tau_r": 0.0, "status": 0}
+    with Participant("forger", scn.rig, listen=False) as f:
+        pub = f.publisher("controller", "command")
+        assert f.wait_matching("controller", "command", 60.0)
+        for i in range(50):
+            pub.put(encode("command", forged, k=10 ** 9 + i, t_nav_pub=time.monotonic()))
+            time.sleep(0.1)  # a controller's rate: the forger keeps at it for 5 s
+    th.join(timeout=120)
+    res = out["res"]
+    assert res.ok and clean.ok, res.summary["nodes"]
+    drv = res.summary["node_counters"]["driver"]
+    assert drv["auth.rejected.controller/command"] >= 50 - 10  # the first may beat matching
+    assert drv.get("rejected.stale_seq", 0) == 0  # the genuine commands were never shut out
+    assert res.summary["table1_rms_m"] == clean.summary["table1_rms_m"]  # bit for bit
+    reports = [m for topic, _, m in read_mcap(tmp_path / "run" / "run.mcap")
+               if topic.endswith("driver/rejected")]
+    assert reports and all(m["topic"] == "controller/command" and m["reason"] == "no_mac"
+                           for m in reports)
+    assert {m["k"] for m in reports} <= {10 ** 9 + i for i in range(50)}

@@ -75,6 +75,10 @@ class ControllerNode(RigNode):
         self.node.subscribe("driver", "applied", self.on_applied)
 
     def on_nav(self, nav: dict[str, Any]) -> None:
+        with self.lock:
+            if nav["k"] <= self.last_k:  # a replay, or a sample overtaken by a newer one
+                self.node.count("nav_out_of_order")
+                return
         if not self.lockstep:  # the first hop of the chain: nav published -> received here
             self.arrival.add(time.monotonic() - nav["t_pub"])
         with self.lock:

@@ -31,6 +31,7 @@ from hil.params.declarations import ParamTable
 from hil.params.service import ParamServer, ScheduledSets
 from hil.results.rundir import final_diag_path
 from hil.runtime import RigClock, install_stop_handlers
+from hil.transport.auth import key_from_env
 from hil.transport.messages import json_safe
 from hil.transport.participant import Participant
 
@@ -127,7 +128,7 @@ class RigNode(abc.ABC):
         """The process: configure, activate, spin until done, deactivate, final diag, close."""
         try:
             self.configure()
-            with Participant(self.name, self.rig) as node:
+            with Participant(self.name, self.rig, auth_key=key_from_env()) as node:
                 self.node = node
                 install_stop_handlers(node.stop)
                 self.params = ParamServer(node, self.param_table(), self.param_lock,

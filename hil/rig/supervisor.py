@@ -29,6 +29,8 @@ from hil.rig.node import SUPERVISOR_ENV
 from hil.rig.recorder import McapRecorder
 from hil.runtime import install_stop_handlers
 from hil.scenario.actuation import driver_config
+from hil.transport.auth import ENV as AUTH_ENV
+from hil.transport.auth import new_key
 from hil.transport.messages import TopicDecoder
 from hil.transport.participant import Participant
 from hil.transport.topics import TOPICS, alive_key, topic
@@ -81,6 +83,7 @@ class _Collector:
         self.applied: dict[int, dict] = {}
         self.diag: dict[str, dict] = {}
         self.params: list[dict] = []  # parameter events, accepted and refused
+        self.rejected: dict[str, int] = {}  # "node: topic (reason)" -> messages it refused
         self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
         self.clock_stop = False
         self.last_t = 0.0
@@ -160,6 +163,9 @@ class Supervisor:
                 col.diag[msg["node"]] = msg
             elif t.message == "param_event":
                 col.params.append(msg)
+            elif t.message == "rejected":
+                what = f"{t.node}: {msg['topic']} ({msg['reason']})"
+                col.rejected[what] = col.rejected.get(what, 0) + 1
             elif t.message == "clock" and msg["stop"]:
                 col.clock_stop = True
 
@@ -273,7 +279,10 @@ class Supervisor:
         """Each node as ``python -m hil.cli node NAME``, in NODE_ORDER (the plant, last,
         waits for the others and for the recorder)."""
         # the nodes stop by themselves when this process is gone (hil.rig.node.RigNode)
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid())})
+        # and accept on their inputs only what the rig's own nodes sent: a key for this run,
+        # in their environment only (hil.transport.auth)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid()),
+                                                        AUTH_ENV: new_key()})
         for name in NODE_ORDER:
             log = open(self.run_dir / f"{name}.log", "wb")
             self.procs[name] = subprocess.Popen(
@@ -463,6 +472,9 @@ def _summary(scn: Any, col: _Collector, dec: TopicDecoder, reports: dict[str, No
         "controller_reaction_s": pct("controller", "reaction_nav_to_command_s"),
     }
     out["node_counters"] = {n: d["counters"] for n, d in col.diag.items()}
+    # messages the nodes refused on their inputs (not signed by the rig), as reported on
+    # <node>/rejected (at most 20 a second each; the counters have every one)
+    out["rejected_inputs"] = dict(sorted(col.rejected.items()))
     out["param_changes"] = [{k: e[k] for k in ("t", "k", "node", "who", "source", "outcome",
                                                "version", "old", "new", "refused")}
                             for e in sorted(col.params, key=lambda e: (e["k"], e["node"],

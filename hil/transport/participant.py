@@ -12,7 +12,8 @@ import time
 import traceback
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-from hil.transport.messages import MESSAGES, TopicDecoder, encode
+from hil.transport.auth import Signer
+from hil.transport.messages import MESSAGES, TopicDecoder, decode, encode
 from hil.transport.session import open_session
 from hil.transport.topics import NODES, alive_key, topic
 
@@ -23,7 +24,10 @@ if TYPE_CHECKING:
 class Participant:
     """One rig process's Zenoh side. Use as a context manager (a session left open hangs exit)."""
 
-    def __init__(self, name: str, rig: RigConfig, listen: bool = True):
+    def __init__(self, name: str, rig: RigConfig, listen: bool = True,
+                 auth_key: bytes | None = None):
+        """``auth_key``: the run key (hil.transport.auth): sign what this participant
+        publishes, accept on its subscriptions only what the rig signed."""
         self.name = name
         self.rig = rig
         self.vehicle = rig.vehicle
@@ -54,6 +58,8 @@ class Participant:
         self._lock = threading.Lock()
         self._token = self.session.liveliness().declare_token(alive_key(self.vehicle, name)) \
             if name in NODES else None
+        self.signer = Signer(auth_key) if auth_key else None
+        self._reports: list[float] = []  # times of the last rejection reports (rate limit)
 
     # -- context -------------------------------------------------------------------------
     def __enter__(self) -> "Participant":
@@ -92,7 +98,12 @@ class Participant:
     def publish(self, name: str, values: Mapping[str, Any] | None = None, /, **kw: Any) -> None:
         """Publish on one of this node's own topics."""
         t = topic(self.name, name)
-        self.publisher(self.name, name).put(encode(t.message, values, **kw))
+        payload = encode(t.message, values, **kw)
+        pub = self.publisher(self.name, name)
+        if self.signer is None:
+            pub.put(payload)
+        else:
+            pub.put(payload, attachment=self.signer.sign(t.key(self.vehicle), payload))
 
     def diag_message(self, t: float) -> dict[str, Any]:
         """The ``diag`` message of this participant now: state, counters (its own and the
@@ -139,9 +150,18 @@ class Participant:
         msg_type = t.message
         assert msg_type in MESSAGES
 
+        signer = self.signer
+
         def on_sample(sample: Any) -> None:
             try:
                 payload = sample.payload.to_bytes()
+                if signer is not None:
+                    att = sample.attachment
+                    mac = None if att is None else att.to_bytes()
+                    if not signer.verify(key, payload, mac):
+                        self._refuse(label, msg_type, payload,
+                                     "no_mac" if mac is None else "bad_mac")
+                        return
                 msg = self.decoder(label, msg_type, payload)
                 if msg is not None:
                     callback(msg)
@@ -151,3 +171,24 @@ class Participant:
                     self.last_error = traceback.format_exc(limit=3)
 
         self._subs.append(self.session.declare_subscriber(key, on_sample))
+
+    REPORTS_PER_S = 20  # rejection reports a second at most (a flood is counted, not echoed)
+
+    def _refuse(self, label: str, msg_type: str, payload: bytes, reason: str) -> None:
+        """A message not from the rig on one of our inputs: counted, reported, dropped."""
+        self.count(f"auth.rejected.{label}")
+        now = time.monotonic()
+        with self._lock:
+            self._reports = [t for t in self._reports if now - t < 1.0]
+            if len(self._reports) >= self.REPORTS_PER_S or self.name not in NODES:
+                self.counters["auth.unreported"] = self.counters.get("auth.unreported", 0) + 1
+                return
+            self._reports.append(now)
+        try:
+            k = int(decode(msg_type, payload).get("k", -1))
+        except Exception:
+            k = -1
+        try:
+            self.publish("rejected", t=now, topic=label, reason=reason, k=k, size=len(payload))
+        except Exception:
+            self.count("auth.report_errors")

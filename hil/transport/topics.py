@@ -45,6 +45,8 @@ TOPICS: tuple[Topic, ...] = (
       for n in NODES),
     *(Topic(n, "param", "param_event", 0.0, f"{n} parameter sets, accepted or refused "
             "(event topic)") for n in NODES),
+    *(Topic(n, "rejected", "rejected", 0.0, f"messages {n} refused on its inputs: not from "
+            "the rig (event topic)") for n in NODES),
 )
 _BY = {(t.node, t.name): t for t in TOPICS}
 
