@@ -375,16 +375,17 @@ def test_a_stalled_driver_does_not_replay_its_backlog(tmp_path):
 
 
 def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
-    """A local process that connects to the driver's endpoint and publishes commands — 50 at
-    10 Hz, with huge step numbers — used to take over (the genuine ones then failed as
+    """A local process that connects to the driver's endpoint and publishes commands — 50 in
+    a second, with huge step numbers — used to take over (the genuine ones then failed as
     stale_seq). Unsigned, they are refused and recorded with why; the lockstep lap is the
     same, to the bit, as one without them."""
     from hil.transport.messages import encode
     from hil.transport.participant import Participant
 
-    clean = launch(_scn(tmp_path / "c", run={"duration": 20.0}), tmp_path / "clean",
+    # 100 s of lap (~4 s at the lockstep rate here): the forger's 1 s lands mid-run
+    clean = launch(_scn(tmp_path / "c", run={"duration": 100.0}), tmp_path / "clean",
                    progress=False)
-    scn = _scn(tmp_path, run={"duration": 20.0})
+    scn = _scn(tmp_path, run={"duration": 100.0})
     out = {}
     th = threading.Thread(target=lambda: out.setdefault(
         "res", launch(scn, tmp_path / "run", progress=False)), daemon=True)
@@ -398,12 +399,13 @@ def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
         assert f.wait_matching("controller", "command", 60.0)
         for i in range(50):
             pub.put(encode("command", forged, k=10 ** 9 + i, t_nav_pub=time.monotonic()))
-            time.sleep(0.1)  # a controller's rate: the forger keeps at it for 5 s
+            time.sleep(0.02)  # 50 Hz: the forger keeps at it for 1 s
     th.join(timeout=120)
     res = out["res"]
     assert res.ok and clean.ok, res.summary["nodes"]
     drv = res.summary["node_counters"]["driver"]
     assert drv["auth.rejected.controller/command"] >= 50 - 10  # the first may beat matching
+    assert th.is_alive() is False and res.summary["steps"]["truth"] == 1001
     assert drv.get("rejected.stale_seq", 0) == 0  # the genuine commands were never shut out
     assert res.summary["table1_rms_m"] == clean.summary["table1_rms_m"]  # bit for bit
     reports = [m for topic, _, m in read_mcap(tmp_path / "run" / "run.mcap")
