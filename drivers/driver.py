@@ -534,6 +534,7 @@ class ActuatorDriver:
                 f"({self._profile.config.fins}) carries: {ceil.delta_max:.6g} rad")
         self._cfg = cfg
         self._default_mix = cfg.fin_mix == DEFAULT_FIN_MIX
+        self._stall_gap = max(cfg.watchdog_timeout + cfg.neutral_period, cfg.status_timeout)
         self._unmix = _pinv(cfg.fin_mix)
 
     @property
@@ -706,7 +707,7 @@ class ActuatorDriver:
         cfg = self._cfg
         c = self._c
         last = self._th.t
-        if last is not None and t - last > self.stall_gap:
+        if last is not None and t - last > self._stall_gap:
             self._resync(t)
         n_out, f_th, self._th = limit_thruster(n, t, self._th, cfg.thruster)
         n_q = self._qn(n_out)
@@ -806,8 +807,7 @@ class ActuatorDriver:
         """s without output that only a stalled driver shows: one polled at its deadlines sends
         at least every ``watchdog_timeout + neutral_period``; and past ``status_timeout`` (the
         devices' watchdog time) the devices no longer hold the last output."""
-        cfg = self._cfg
-        return max(cfg.watchdog_timeout + cfg.neutral_period, cfg.status_timeout)
+        return self._stall_gap
 
     def _resync(self, t: float) -> None:
         """After a gap in the driver's own output longer than :attr:`stall_gap` (it was
