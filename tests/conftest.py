@@ -127,3 +127,13 @@ def _no_bus_left_open() -> Any:
     for b in left:
         b.close()
     assert not left, f"the test left {len(left)} CAN bus(es) open: {left}"
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` selects: `pytest -m "not slow"` boots no guest
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """A socketcan test needs a real vcan0 (a QEMU guest to boot here): slow, like every test
+    that starts a process."""
+    for item in items:
+        if item.get_closest_marker("socketcan") is not None \
+                and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.slow)

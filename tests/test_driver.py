@@ -192,11 +192,13 @@ def check_wire(cfg, frames, results, *, jitter):
             v0, t0 = last[fid]
             assert f.t_submit >= t0  # never reordered
             bound = rate[fid] * (f.t_submit - t0) + res[fid] + EPS
-            if f.t_submit - t0 > max(cfg.watchdog_timeout + cfg.neutral_period,
-                                     cfg.status_timeout):
-                # the caller did not poll for longer than a live driver can be silent (a
-                # stall): the limiter restarts from the devices' safe output, 0
-                v0, bound = 0.0, res[fid] + EPS
+            gap = max(cfg.watchdog_timeout + cfg.neutral_period, cfg.status_timeout)
+            if f.t_submit - t0 > gap and abs(v - v0) > bound:
+                # a gap on the wire longer than a live driver is silent: the driver may have
+                # been stalled (the caller did not poll), and then its limiter restarted from
+                # the devices' safe output, 0, at its first output after the gap (whose frame
+                # the jitter may have dropped) — the one other way this frame is right
+                v0, bound = 0.0, rate[fid] * (f.t_submit - t0 - gap) + res[fid] + EPS
         else:
             assert t_first is not None and f.t_submit >= t_first
             bound = rate[fid] * (credit[fid] + f.t_submit - t_first) + res[fid] + EPS
