@@ -82,6 +82,8 @@ def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path, pro
     try:
         with Participant("controller", scn.rig) as node:  # the test plays the controller
             node.subscribe("driver", "diag", diags.append)
+            refused: list = []
+            node.subscribe("driver", "rejected", refused.append)
             assert node.wait_matching("controller", "command", 60.0)
             for k in range(10):  # 1 s of valid commands
                 # stamped like the plant's nav: the driver refuses commands older than 0.25 s
@@ -122,5 +124,8 @@ def test_driver_process_survives_garbage_and_sends_nothing_from_it(tmp_path, pro
     states = [m["State"] for t, m in dec[hb_id] if t_garbage <= t <= t_end]
     assert 2 in states  # neutral_watchdog: garbage does not feed the watchdog
     c = diags[-1]["counters"]
+    # each command the core refused is on driver/rejected with its reason (the recording's)
+    reasons = {m["reason"] for m in refused if m["topic"] == "controller/command"}
+    assert {"nonfinite", "out_of_range"} <= reasons, refused
     assert c["rx_errors.controller/command"] >= 3 * 7
     assert c["rejected.nonfinite"] >= 3 * 2 and c["rejected.out_of_range"] >= 3 * 2

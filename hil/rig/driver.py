@@ -120,6 +120,8 @@ class DriverNode(RigNode):
         applied = {"k": msg["k"], "t": now, "n": res.n, "delta_s": res.delta_s,
                    "delta_r": res.delta_r, "lim_n": int(res.flags_n), "lim_s": int(res.flags_s),
                    "lim_r": int(res.flags_r), "accepted": res.accepted, "state": drv.state_name}
+        if not res.accepted:  # every command refused is in the recording, with why
+            self.node.report_rejected("controller/command", res.reason, int(msg["k"]))
         return drv.poll(now), applied
 
     def collect_status(self, t_end_step: float) -> bool:

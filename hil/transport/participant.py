@@ -177,6 +177,15 @@ class Participant:
     def _refuse(self, label: str, msg_type: str, payload: bytes, reason: str) -> None:
         """A message not from the rig on one of our inputs: counted, reported, dropped."""
         self.count(f"auth.rejected.{label}")
+        try:
+            k = int(decode(msg_type, payload).get("k", -1))
+        except Exception:
+            k = -1
+        self.report_rejected(label, reason, k, len(payload))
+
+    def report_rejected(self, label: str, reason: str, k: int = -1, size: int = 0) -> None:
+        """Put a refused input on ``<node>/rejected`` (the recording shows what, and why):
+        at most REPORTS_PER_S a second, the rest counted as ``auth.unreported``."""
         now = time.monotonic()
         with self._lock:
             self._reports = [t for t in self._reports if now - t < 1.0]
@@ -185,10 +194,6 @@ class Participant:
                 return
             self._reports.append(now)
         try:
-            k = int(decode(msg_type, payload).get("k", -1))
-        except Exception:
-            k = -1
-        try:
-            self.publish("rejected", t=now, topic=label, reason=reason, k=k, size=len(payload))
+            self.publish("rejected", t=now, topic=label, reason=reason, k=k, size=size)
         except Exception:
             self.count("auth.report_errors")
