@@ -211,14 +211,18 @@ class DriverConfig:
         for name in ("watchdog_timeout", "heartbeat_period", "status_timeout", "neutral_period"):
             object.__setattr__(self, name, _positive(name, getattr(self, name)))
         age = self.max_command_age  # inf: no bound (hosts without a shared clock)
-        if not (isinstance(age, Real) and not isinstance(age, bool) and age == math.inf):
-            try:
-                age = _positive("max_command_age", age)
-            except DriverConfigError:
-                raise DriverConfigError(f"max_command_age must be > 0 s or inf, got "
-                                        f"{self.max_command_age!r}") from None
+        if isinstance(age, bool) or not isinstance(age, Real) or not float(age) > 0.0:
+            raise DriverConfigError(f"max_command_age must be > 0 s or inf, got {age!r}")
         object.__setattr__(self, "max_command_age", float(age))
         object.__setattr__(self, "fin_mix", _check_mix(self.fin_mix))
+
+    @property
+    def neutral_time(self) -> float:
+        """s a stop takes at most to ramp every output from its limit to 0 at the rate limits,
+        plus two neutral resends (the driver's stop budget; the launcher waits for it)."""
+        thr, fins = self.thruster, self.fins
+        return max(thr.n_max / thr.ndot_max, fins.delta_max / fins.rate_max) \
+            + 2 * self.neutral_period
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> DriverConfig:

@@ -216,20 +216,13 @@ class DriverNode(RigNode):
             self._rx.join(timeout=1.0)
         self.neutral_ramp()
 
-    def neutral_budget(self) -> float:
-        """s a stop may take to ramp every output to 0 at the limits (+ two resends)."""
-        cfg = self.drv.config
-        thr, fins = cfg.thruster, cfg.fins
-        return max(thr.n_max / thr.ndot_max, fins.delta_max / fins.rate_max) \
-            + 2 * cfg.neutral_period
-
     def neutral_ramp(self) -> None:
         """The run's last frames are neutral: from the end of the run (or a lost supervisor)
         the driver sends neutral through the limiter until every output is 0 — at most
-        :meth:`neutral_budget` s (STOP_BUDGET_ORPHAN s without a supervisor: the devices'
+        the config's ``neutral_time`` (STOP_BUDGET_ORPHAN s without a supervisor: the devices'
         own watchdogs take over from there). Lockstep ramps in simulated time, at once."""
         drv = self.drv
-        budget = self.neutral_budget()
+        budget = drv.config.neutral_time
         if self.supervisor_lost:
             budget = min(budget, STOP_BUDGET_ORPHAN)
         with self.lock:

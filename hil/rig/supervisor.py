@@ -95,14 +95,6 @@ FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is
 STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
 
 
-def stop_ramp(scn: Any) -> float:
-    """s the driver needs from its last command to neutral on the wire: the watchdog, then
-    the ramp of each output to 0 at the scenario's limits (and a resend of margin)."""
-    cp = scn.controller
-    thr, fins = cp.thruster, cp.fins
-    return max(thr.n_max / thr.ndot_max, fins.delta_max / fins.rate_max) + 0.2
-
-
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
            start_timeout: float = 30.0) -> LaunchResult:
     """Run the scenario on the four-process rig (``hil launch``): see :class:`Supervisor`."""
@@ -131,8 +123,9 @@ class Supervisor:
         self.rec: McapRecorder | None = None
         # after a failure the run goes on until the failsafe is complete on the wire: the
         # driver's watchdog and its ramp to neutral (or the devices' watchdog and spin-down)
-        wd = driver_config(scn)[0].watchdog_timeout
-        self.failure_grace = max(FAILURE_GRACE, wd + stop_ramp(scn) + 0.5)
+        drv_cfg = driver_config(scn)[0]
+        self.stop_ramp = drv_cfg.neutral_time  # s the driver's neutral ramp takes at most
+        self.failure_grace = max(FAILURE_GRACE, drv_cfg.watchdog_timeout + self.stop_ramp + 0.5)
 
     # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
     def on_sample(self, sample: Any) -> None:
@@ -229,7 +222,7 @@ class Supervisor:
             finally:
                 interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
                 self.finished.set()
-                _stop_all(self.procs, stop_ramp(self.scn) + 1.0)
+                _stop_all(self.procs, self.stop_ramp + 1.0)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
                         self.reports[name].returncode = p.returncode
