@@ -90,6 +90,15 @@ def _schedule_faults(bank: Any, cfg: Any, t: float, now: dict[str, Any]) -> None
             now[dev] = want
 
 
+def _divergence(ref: Desired, s: tuple[float, ...], t: float) -> str:
+    """Why the run stops as diverged at ``t`` ("" while the tracking error is below
+    DIVERGED_ERROR; a NaN position diverges too)."""
+    ex, ey, ez = ref.x - s[0], ref.y - s[1], ref.z - s[2]
+    if ex * ex + ey * ey + ez * ez < DIVERGED_ERROR ** 2:
+        return ""
+    return f"tracking error above {DIVERGED_ERROR} m at t = {t:.1f} s"
+
+
 def _start(scn: Scenario) -> tuple:
     """What both command paths start from: controller params, period, sample count, the
     reference at every sample, the dynamics, the sensors, the trimmed initial state and
@@ -129,9 +138,9 @@ def run(scn: Scenario) -> SimResult:
         meas = sensors.measure(t, s, cur)
         cmd, diag, mem = step(meas, ref, cp, mem)
         rows.append((t, *s, *meas[1:], *ref[1:], *cmd, *diag, *act))
-        ex, ey, ez = ref.x - s[0], ref.y - s[1], ref.z - s[2]
-        if not (ex * ex + ey * ey + ez * ez < DIVERGED_ERROR ** 2):
-            diverged, reason = True, f"tracking error above {DIVERGED_ERROR} m at t = {t:.1f} s"
+        reason = _divergence(ref, s, t)
+        if reason:
+            diverged = True
             break
         if k == K - 1:
             break
@@ -248,9 +257,9 @@ def _run_driver(scn: Scenario) -> SimResult:
         poll(t)
         rows.append((t, *s, *meas[1:], *ref[1:], *cmd, *diag, *bank_at(t),
                      res.n, res.delta_s, res.delta_r, float(res.accepted), float(drv.state)))
-        ex, ey, ez = ref.x - s[0], ref.y - s[1], ref.z - s[2]
-        if not (ex * ex + ey * ey + ez * ez < DIVERGED_ERROR ** 2):
-            diverged, reason = True, f"tracking error above {DIVERGED_ERROR} m at t = {t:.1f} s"
+        reason = _divergence(ref, s, t)
+        if reason:
+            diverged = True
             break
         if k == K - 1:
             break

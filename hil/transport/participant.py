@@ -177,22 +177,34 @@ class Participant:
     def _refuse(self, label: str, msg_type: str, payload: bytes, reason: str) -> None:
         """A message not from the rig on one of our inputs: counted, reported, dropped."""
         self.count(f"auth.rejected.{label}")
+        now = self._report_slot()
+        if now is None:  # a flood: counted only, not decoded for a report
+            return
         try:
             k = int(decode(msg_type, payload).get("k", -1))
         except Exception:
             k = -1
-        self.report_rejected(label, reason, k, len(payload))
+        self._report(now, label, reason, k, len(payload))
 
     def report_rejected(self, label: str, reason: str, k: int = -1, size: int = 0) -> None:
         """Put a refused input on ``<node>/rejected`` (the recording shows what, and why):
         at most REPORTS_PER_S a second, the rest counted as ``auth.unreported``."""
+        now = self._report_slot()
+        if now is not None:
+            self._report(now, label, reason, k, size)
+
+    def _report_slot(self) -> float | None:
+        """The time of a report that may go out now, or None (counted as unreported)."""
         now = time.monotonic()
         with self._lock:
             self._reports = [t for t in self._reports if now - t < 1.0]
             if len(self._reports) >= self.REPORTS_PER_S or self.name not in NODES:
                 self.counters["auth.unreported"] = self.counters.get("auth.unreported", 0) + 1
-                return
+                return None
             self._reports.append(now)
+        return now
+
+    def _report(self, now: float, label: str, reason: str, k: int, size: int) -> None:
         try:
             self.publish("rejected", t=now, topic=label, reason=reason, k=k, size=size)
         except Exception:
