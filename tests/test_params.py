@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -530,10 +531,9 @@ def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
 
     sec = tmp_path / "secrets"
     init_profile(sec)
-    assert oct((sec / "users.txt").stat().st_mode & 0o777) == "0o600"
     over = node_overrides(sec, "auv1")
     assert over["scouting/gossip/enabled"] is False
-    assert over["access_control"]["subjects"][0]["usernames"] == ["rig", "viewer"]
+    assert over["access_control"]["default_permission"] == "deny"  # tests/test_secure.py
     rig = {**isolated_rig(tmp_path.name), "secure": str(sec)}
     scn = load_scenario("figure8", {"rig": rig})
     sets = sum((["--set", s] for s in as_sets(rig)), []) + ["--set", f"rig.secure={sec}"]
@@ -541,6 +541,7 @@ def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
     proc = procs.hil("launch", "figure8", "--clock", "wall", "--duration", "150", "--quiet",
                      "--no-plots", "--out", str(tmp_path / "run"), *sets,
                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    status = sets + ["--json", "--duration", "1"]
     sets += ["--timeout", "1"]
     from dataclasses import replace
 
@@ -551,6 +552,11 @@ def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
     with client(sec / "tuner.credentials") as tuner:
         start = _wait_service(tuner, "controller")
         assert start["values"]["K_y"] == 0.216
+        r = _hil("status", *status, "--credentials", str(sec / "viewer.credentials"))
+        assert r.returncode == 0, r.stderr  # hil status as a read-only user sees the rig
+        snap = json.loads(r.stdout)
+        assert all(snap["nodes"][n]["alive"] for n in ("plant", "controller", "driver"))
+        assert snap["topics"]["plant/nav"]["rate_hz"] > 0
         with client(None) as anon:
             assert not anon.connected(1.0)
             with pytest.raises(ParamServiceError, match="refused this session"):
@@ -568,6 +574,14 @@ def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
             assert r.returncode == 2 and "NOT ALLOWED" in r.stderr
             wait_for(lambda: len(truth) > 3, 60.0, "telemetry at the read-only user")
             sub.undeclare()
+            # a viewer's forged command: dropped by the driver's access control, never seen
+            from hil.transport.messages import MESSAGES, encode
+            for k in range(5):
+                forged = {f.name: 0.0 for f in MESSAGES["command"].fields}
+                forged.update(k=10**6 + k, status=0, n=300.0, delta_r=0.2,
+                              t_nav_pub=time.monotonic())
+                viewer.node.session.put(f"hil/{scn.rig.vehicle}/controller/command",
+                                        encode("command", **forged))
         assert len(truth) > 3  # telemetry keeps flowing to the read-only user
         r = _hil("param", "set", "controller", "K_y=0.31", *sets)
         assert r.returncode == 2 and "refused this session" in r.stderr
@@ -579,6 +593,9 @@ def test_secure_profile_only_the_tuner_sets(tmp_path, procs):
     assert proc.wait(timeout=60) == 130, proc.stdout.read()
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["failed_nodes"] == [] and summary["interrupted"]
+    assert summary["rejected_inputs"] == {}  # the viewer's puts never reached a node
+    assert not any(k.startswith("auth.rejected") for c in summary["node_counters"].values()
+                   for k in c)
     assert [(c["node"], c["new"]) for c in summary["param_changes"]] == [
         ("controller", {"K_y": 0.3})]
 

@@ -65,6 +65,22 @@ def _add_zenoh_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", metavar="FILE", help="a JSON5 Zenoh config file")
 
 
+def _add_credentials_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--credentials", metavar="FILE",
+                   help="secure profile: this user's credentials file from hil secure init "
+                        "(default: $HIL_ZENOH_CREDENTIALS)")
+
+
+def with_credentials(rig: Any, args: argparse.Namespace) -> Any:
+    """The rig config of a client, with its secure-profile credentials (if any) applied."""
+    from dataclasses import replace
+
+    from hil.transport.secure import client_overrides
+
+    auth = client_overrides(getattr(args, "credentials", None))
+    return replace(rig, zenoh={**auth, **dict(rig.zenoh)}) if auth else rig
+
+
 def dispatch(args: argparse.Namespace) -> int:
     """Run a parsed subcommand: user errors end as one ``error: ...`` line (exit 2), the
     traceback only with ``--debug``; Ctrl-C exits 130."""

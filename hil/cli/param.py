@@ -33,18 +33,13 @@ class ParamCliError(ValueError):
 def _rig(args: argparse.Namespace) -> Any:
     from dataclasses import replace
 
-    from hil.cli.common import _rig_overrides
+    from hil.cli.common import _rig_overrides, with_credentials
     from hil.scenario.files import load_rig
 
     rig = load_rig(args.scenario, _rig_overrides(args))
     if args.vehicle:
         rig = replace(rig, vehicle=args.vehicle)
-    from hil.transport.secure import client_overrides
-
-    auth = client_overrides(args.credentials, args.user)
-    if auth:
-        rig = replace(rig, zenoh={**auth, **dict(rig.zenoh)})
-    return rig
+    return with_credentials(rig, args)
 
 
 def _split_node(words: list[str]) -> tuple[str | None, list[str]]:
@@ -272,7 +267,7 @@ def _watch(args: argparse.Namespace, node: str | None) -> int:
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    from hil.cli.common import _add_zenoh_arguments
+    from hil.cli.common import _add_credentials_argument, _add_zenoh_arguments
 
     p = subparsers.add_parser(
         "param", help="live parameters of a running rig (list, get, set, watch, dump, load)",
@@ -299,10 +294,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="watch: stop after this many seconds")
     p.add_argument("-o", "--output", help="dump: write to this file")
     p.add_argument("--json", action="store_true")
-    p.add_argument("--credentials", metavar="FILE",
-                   help="secure profile: a file with this user's `user:password` line "
-                        "(default: $HIL_ZENOH_USER / $HIL_ZENOH_PASSWORD)")
-    p.add_argument("--user", help="secure profile: the user (password in $HIL_ZENOH_PASSWORD)")
+    _add_credentials_argument(p)
     _add_zenoh_arguments(p)
     p.set_defaults(func=cmd_param)
     return p

@@ -10,11 +10,14 @@ from hil.transport.secure import RIG_USER, init_profile
 
 def add_parser(subparsers: Any) -> Any:
     p = subparsers.add_parser(
-        "secure", help="make a secure profile: only the tuning user may set parameters",
-        description="Write a secure profile's secrets (Zenoh user/password dictionary and one "
-                    "credentials file per user, mode 0600) into DIR — keep it outside the "
-                    "repository. Run the rig with --set rig.secure=DIR; tune with hil param "
-                    "--credentials DIR/tuner.credentials (or HIL_ZENOH_USER/HIL_ZENOH_PASSWORD).")
+        "secure", help="make a secure profile: mutual TLS, deny by default, only the tuner sets",
+        description="Write a secure profile into DIR (keep it outside the repository): its own "
+                    "certificate authority and one credentials file per user (private key, "
+                    "certificate, CA; mode 0600). Run the rig with --set rig.secure=DIR: every "
+                    "link is mutual TLS and each node denies by default — the rig user runs "
+                    "the rig, read-only users only watch, the tuning user also sets "
+                    "parameters. Clients take --credentials DIR/USER.credentials (or "
+                    "$HIL_ZENOH_CREDENTIALS).")
     p.add_argument("action", choices=("init",))
     p.add_argument("directory")
     p.add_argument("--tuner", default="tuner", help="the tuning user (default: tuner)")
@@ -26,10 +29,13 @@ def add_parser(subparsers: Any) -> Any:
                             args.force)
         d = Path(args.directory)
         users = [RIG_USER, prof['tuner'], *prof['read_only']]
-        print(f"wrote {d}/users.txt and {', '.join(f'{u}.credentials' for u in users)}")
+        print(f"wrote {d}/ca.pem and {', '.join(f'{u}.credentials' for u in users)} "
+              f"(valid until {prof['valid_until']})")
         print(f"run the rig with: hil launch SCENARIO --set rig.secure={d}")
         print(f"tune with:        hil param set --set rig.secure={d} --credentials "
               f"{d}/{prof['tuner']}.credentials controller K_y=0.3")
+        print(f"watch with:       hil status --set rig.secure={d} --credentials "
+              f"{d}/{prof['read_only'][0]}.credentials")
         return 0
 
     p.set_defaults(func=run)

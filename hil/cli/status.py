@@ -19,7 +19,9 @@ def _rig_from_args(args: argparse.Namespace) -> Any:
     rig = load_rig(args.scenario, parse_overrides(args.set or []))
     if args.vehicle is not None:
         rig = replace(rig, vehicle=args.vehicle)  # validated by RigConfig.__post_init__
-    return rig
+    from hil.cli.common import with_credentials
+
+    return with_credentials(rig, args)
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -106,5 +108,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="refresh every second until Ctrl-C (rates over the last --duration s)")
     p.add_argument("--json", action="store_true",
                    help="print JSON (with --watch: one JSON object per line)")
+    from hil.cli.common import _add_credentials_argument
+
+    _add_credentials_argument(p)
     p.set_defaults(func=cmd_status)
     return p

@@ -52,8 +52,9 @@ class ParamClient:
         if not self.connected(0.0):
             return ParamServiceError(
                 f"{what}: no rig node reachable at {self._endpoints} — the rig is not running "
-                f"there, or it refused this session (secure profile: check the user and "
-                f"password, e.g. HIL_ZENOH_USER / HIL_ZENOH_PASSWORD or --credentials)")
+                f"there, or it refused this session (secure profile: give this user's "
+                f"credentials file from hil secure init, --credentials FILE or "
+                f"$HIL_ZENOH_CREDENTIALS)")
         alive = self.node.alive_nodes(min(self.timeout, 1.0))
         if (node is None and alive) or (node is not None and node in alive):
             return ParamServiceError(

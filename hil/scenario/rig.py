@@ -48,7 +48,9 @@ class RigConfig:
             raise RigConfigError(f"rig.zenoh_port must be a port number, got {self.zenoh_port!r}")
 
     def endpoints(self) -> dict[str, str]:
-        return node_endpoints(self.zenoh_port, NODES, self.zenoh_host)
+        # the secure profile runs every link over mutual TLS (hil/transport/secure.py)
+        return node_endpoints(self.zenoh_port, NODES, self.zenoh_host,
+                              "tls" if self.secure else "tcp")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "RigConfig":

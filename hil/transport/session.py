@@ -28,9 +28,10 @@ class ZenohConfigError(ValueError):
     pass
 
 
-def node_endpoints(base_port: int, nodes: Iterable[str], host: str = "127.0.0.1") -> dict[str, str]:
+def node_endpoints(base_port: int, nodes: Iterable[str], host: str = "127.0.0.1",
+                   scheme: str = "tcp") -> dict[str, str]:
     """Each node listens on its own port: base, base+1, ... in the order given."""
-    return {n: f"tcp/{host}:{base_port + i}" for i, n in enumerate(nodes)}
+    return {n: f"{scheme}/{host}:{base_port + i}" for i, n in enumerate(nodes)}
 
 
 def make_config(listen: list[str], connect: list[str], file: str | Path | None = None,
