@@ -13,7 +13,8 @@ import threading
 from collections import deque
 from typing import Iterable, Sequence
 
-__all__ = ["percentile", "percentiles", "Samples", "WINDOW", "LATENCY_MIN", "LATENCY_MAX"]
+__all__ = ["percentile", "percentiles", "Samples", "PerMinute", "WINDOW", "LATENCY_MIN",
+           "LATENCY_MAX"]
 
 WINDOW = 5000  # samples a node keeps per statistic (bounded memory at any rate)
 # a latency between two processes of this host outside these bounds is implausible (a forged
@@ -81,3 +82,44 @@ class Samples:
         if bad:
             out[f"{name}.implausible"] = float(bad)
         return out
+
+
+class PerMinute:
+    """One statistic per window of ``period`` seconds of the caller's clock (a minute by
+    default): the open window's samples, and for each closed one a row ``{"minute", "n",
+    "p50", "p99", "max"}`` — memory of one window plus four numbers a minute (thread-safe)."""
+
+    def __init__(self, period: float = 60.0) -> None:
+        if not period > 0:
+            raise ValueError(f"period must be > 0, got {period!r}")
+        self.period = period
+        self._start: float | None = None
+        self._i = 0
+        self._cur: list[float] = []
+        self._rows: list[dict[str, float]] = []
+        self._lock = threading.Lock()
+
+    def _row(self) -> dict[str, float]:
+        s = sorted(self._cur)
+        return {"minute": float(self._i), "n": float(len(s)),
+                "p50": percentile(s, 0.5, presorted=True),
+                "p99": percentile(s, 0.99, presorted=True), "max": s[-1]}
+
+    def add(self, now: float, x: float) -> None:
+        with self._lock:
+            if self._start is None:
+                self._start = now
+            i = int((now - self._start) // self.period)
+            if i != self._i:
+                if self._cur:
+                    self._rows.append(self._row())
+                self._i, self._cur = i, []
+            self._cur.append(x)
+
+    def rows(self) -> list[dict[str, float]]:
+        """The closed windows' rows, and the open one's (``"partial": 1.0``) if it has any."""
+        with self._lock:
+            out = list(self._rows)
+            if self._cur:
+                out.append({**self._row(), "partial": 1.0})
+            return out

@@ -170,6 +170,10 @@ def test_wall_rig_tracks_like_sim(tmp_path):
     assert lat["nav_to_can_frame_s"]["n"] > 500
     for k in ("control_tick_lateness_s", "nav_to_can_frame_s"):
         assert 0 <= lat[k]["p50"] <= lat[k]["p99"] <= lat[k]["max"]
+    rows = lat["control_tick_lateness_per_minute_s"]  # the plant's, a row per wall minute
+    assert rows[0]["minute"] == 0 and rows[0]["n"] >= 500 and "partial" not in rows[0]
+    assert sum(r["n"] for r in rows) == lat["control_tick_lateness_s"]["n"]
+    assert max(r["max"] for r in rows) == lat["control_tick_lateness_s"]["max"]
 
 
 def test_garbage_on_every_subscribed_key_is_refused_and_the_rig_keeps_flying(tmp_path):
@@ -342,6 +346,16 @@ def test_the_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path, proc
     drv = json.loads((out / "driver-diag.json").read_text())["counters"]
     assert drv["stops"] == 1
     assert drv.get("stop.neutral_reached", 0) + drv.get("stop.neutral_cut_short", 0) == 1
+    # no summary, a recording without its footer: hil recover makes the run whole
+    from hil.rig.recover import recording_complete
+
+    assert not (out / "summary.json").exists() and not recording_complete(out / "run.mcap")
+    r = procs.hil("recover", str(out), "--no-plots", log=tmp_path / "recover.log")
+    assert r.wait(timeout=120) == 0, (tmp_path / "recover.log").read_text()
+    assert recording_complete(out / "run.mcap")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["recovered"]["nodes_saw_their_supervisor_lost"] == sorted(pids)
+    assert s["steps"]["truth"] >= 30 and s["table1_rms_m"]["total"] > 0
 
 
 def test_a_stalled_driver_does_not_replay_its_backlog(tmp_path):
@@ -413,3 +427,49 @@ def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
     assert reports and all(m["topic"] == "controller/command" and m["reason"] == "no_mac"
                            for m in reports)
     assert {m["k"] for m in reports} <= {10 ** 9 + i for i in range(50)}
+
+
+def test_hil_recover_rebuilds_a_cut_run_from_its_recording(tmp_path):
+    """The summary built from the recording is the launcher's own (same numbers); a recording
+    cut as a SIGKILL of the launcher cuts it becomes a complete one, and its summary covers
+    the steps it still holds."""
+    import shutil
+    import subprocess
+    import sys
+
+    from hil.rig.recover import RecoverError, recording_complete, recover
+
+    scn = _scn(tmp_path, run={"duration": 30.0})
+    run_dir = tmp_path / "run"
+    live = launch(scn, run_dir, progress=False).summary
+    with pytest.raises(RecoverError, match="whole"):
+        recover(run_dir)  # nothing to do
+    again = recover(run_dir, force=True)
+    for k in ("table1_rms_m", "steps", "rejected_inputs", "param_changes", "failed_nodes"):
+        assert again[k] == live[k], k
+    assert again["recovered"]["recording_was_complete"]
+
+    cut = tmp_path / "cut"
+    cut.mkdir()
+    for f in ("scenario.toml", "pids.json", *(f"{n}-diag.json" for n in
+                                              ("plant", "controller", "driver", "devices"))):
+        shutil.copy(run_dir / f, cut / f)
+    data = (run_dir / "run.mcap").read_bytes()
+    (cut / "run.mcap").write_bytes(data[: len(data) * 6 // 10])  # no footer, a chunk cut
+    (cut / ".steps-truth.bin").write_bytes(b"left by the dead launcher")
+    assert not recording_complete(cut / "run.mcap")
+    r = subprocess.run([sys.executable, "-m", "hil", "recover", str(cut), "--no-plots"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "run.mcap rewritten whole" in r.stdout
+    assert recording_complete(cut / "run.mcap")
+    s = json.loads((cut / "summary.json").read_text())
+    assert not s["recovered"]["recording_was_complete"] and s["interrupted"]
+    assert 0 < s["steps"]["truth"] < live["steps"]["truth"]
+    assert s["steps"]["command"] >= s["steps"]["truth"] - 2
+    assert (cut / "timeseries.parquet").exists() and not list(cut.glob(".steps-*"))
+    n = sum(1 for _ in read_mcap(cut / "run.mcap"))
+    assert n == s["recovered"]["rewritten"] > 0.9 * s["recovered"]["messages"]
+    r = subprocess.run([sys.executable, "-m", "hil", "recover", str(tmp_path / "nothing")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "not a rig run directory" in r.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 from typing import Sequence
 
 from hil.cli.common import (
@@ -86,6 +87,27 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     for p in write_report(args.run_dir):
         print(p)
+    return 0
+
+
+def _cmd_recover(args: argparse.Namespace) -> int:
+    from hil.results.metrics import table1_row
+    from hil.rig.recover import recover
+
+    s = recover(args.run_dir, force=args.force)
+    r = s["recovered"]
+    if args.json:
+        print(json.dumps(s, indent=2, default=str))
+        return 0
+    what = "summary rebuilt" if r["recording_was_complete"] else "run.mcap rewritten whole"
+    skipped = f" ({r['skipped']} unreadable)" if r["skipped"] else ""
+    print(f"{args.run_dir}: {what} from {r['messages']} recorded messages{skipped}; "
+          f"summary.json written")
+    if "table1_rms_m" in s:
+        print(table1_row(s["table1_rms_m"]))
+    if not args.no_plots and (Path(args.run_dir) / "timeseries.parquet").exists():
+        from hil.results.report import write_report
+        write_report(args.run_dir)
     return 0
 
 
@@ -219,6 +241,18 @@ def _parser() -> argparse.ArgumentParser:
     add_vm_parser(sub)
     from hil.cli.sweep import add_parser as add_sweep_parser
     add_sweep_parser(sub)
+
+    p = sub.add_parser("recover", help="make a run whose launcher died whole: a complete "
+                       "run.mcap and its summary.json",
+                       description="Rewrite a cut run.mcap (the launcher was killed: no "
+                                   "footer) into a complete recording and write summary.json, "
+                                   "timeseries.parquet and the plots from it.")
+    p.add_argument("run_dir")
+    p.add_argument("--force", action="store_true",
+                   help="rebuild the summary of a run that is already whole")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_cmd_recover)
 
     p = sub.add_parser("report", help="write PNG plots of a run directory")
     p.add_argument("run_dir")

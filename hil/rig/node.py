@@ -109,6 +109,11 @@ class RigNode(abc.ABC):
         for changes in self.schedule.due(t):
             self.params.apply(changes, "schedule", "schedule")
 
+    def final_extra(self) -> dict[str, Any]:
+        """What the node's final diag file holds besides its diag message (series too long
+        for a message every second)."""
+        return {}
+
     def publish_diag(self, final: bool = False) -> None:
         """Counters and stats on ``<node>/diag``; ``final`` also writes them to
         ``<run_dir>/<node>-diag.json`` first (a put just before the session closes may never
@@ -118,7 +123,7 @@ class RigNode(abc.ABC):
         if final and self.run_dir is not None:
             try:
                 final_diag_path(self.run_dir, self.name).write_text(
-                    json.dumps(json_safe(msg), indent=1) + "\n")
+                    json.dumps(json_safe({**msg, **self.final_extra()}), indent=1) + "\n")
             except OSError:  # a full disk must not fail the node's shutdown
                 msg["counters"]["diag.write_errors"] = 1.0
         self.node.publish("diag", msg)

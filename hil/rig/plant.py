@@ -22,7 +22,7 @@ from hil.params.declarations import ParamTable, plant_table
 from hil.rig.node import RigNode
 from hil.runtime import RigClock
 from hil.scenario.initial import initial_state
-from hil.stats import Samples
+from hil.stats import PerMinute, Samples
 from plant.actuators import Actuators
 from plant.dynamics import STATE_NAMES, make_derivatives, rk4_step
 from plant.sensors import Sensors
@@ -69,6 +69,7 @@ class PlantNode(RigNode):
         self.plock = threading.Lock()  # parameters: installed at the start of a step
         self.timeouts = 0
         self.lateness = Samples()  # wall clock: tick time - its deadline (real seconds)
+        self.lateness_minutes = PerMinute()  # the same, a row per wall minute of the run
         self.t0_wall = time.monotonic()
         self._table: ParamTable | None = None
 
@@ -128,7 +129,9 @@ class PlantNode(RigNode):
             self.clock.sleep_until(t, node.stop)
             if node.stop.is_set():
                 return False
-            self.lateness.add((self.clock.now() - t) / self.rig.time_scale)
+            late = (self.clock.now() - t) / self.rig.time_scale
+            self.lateness.add(late)
+            self.lateness_minutes.add(time.monotonic(), late)
         self.apply_scheduled(t)
         with self.plock:  # a set from now on acts from step k + 1
             assert self._table is not None
@@ -188,6 +191,9 @@ class PlantNode(RigNode):
     def update_diag(self) -> None:
         self.node.stats.update(self.lateness.percentiles("tick_lateness_s"))
         self.node.stats["lockstep_timeouts"] = self.timeouts
+
+    def final_extra(self) -> dict[str, Any]:
+        return {"per_minute": {"tick_lateness_s": self.lateness_minutes.rows()}}
 
     def deactivate(self) -> None:
         self.t_diag = self.K * self.period

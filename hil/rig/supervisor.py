@@ -9,7 +9,6 @@ stops everyone on Ctrl-C/SIGTERM or at the scenario's end, and writes ``summary.
 from __future__ import annotations
 
 import json
-import math
 import os
 import queue
 import signal
@@ -21,12 +20,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from hil.results.metrics import summarize
-from hil.results.rundir import final_diag_path, write_scenario, write_summary, write_timeseries
+from hil.results.rundir import final_diag_path, write_scenario, write_summary
 from hil.rig.node import SUPERVISOR_ENV
 from hil.rig.recorder import McapRecorder
+from hil.rig.summary import Collector, build_summary
 from hil.runtime import install_stop_handlers
 from hil.scenario.actuation import driver_config
 from hil.transport.auth import ENV as AUTH_ENV
@@ -73,23 +70,6 @@ class LaunchResult:
         return not any(n.failed for n in self.nodes.values()) and not self.summary.get("diverged")
 
 
-class _Collector:
-    """Decoded copies of the topics the summary needs, keyed by step."""
-
-    def __init__(self) -> None:
-        self.truth: dict[int, dict] = {}
-        self.nav: dict[int, dict] = {}
-        self.command: dict[int, dict] = {}
-        self.applied: dict[int, dict] = {}
-        self.diag: dict[str, dict] = {}
-        self.params: list[dict] = []  # parameter events, accepted and refused
-        self.rejected: dict[str, int] = {}  # "node: topic (reason)" -> messages it refused
-        self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
-        self.clock_stop = False
-        self.last_t = 0.0
-        self.last_err = (math.nan, math.nan, math.nan)
-
-
 HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
 FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
 STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
@@ -110,7 +90,7 @@ class Supervisor:
         self.scn, self.rig, self.run_dir = scn, scn.rig, Path(run_dir)
         self.progress, self.hang_timeout, self.start_timeout = progress, hang_timeout, \
             start_timeout
-        self.col = _Collector()
+        self.col = Collector(self.run_dir)
         self.dec = TopicDecoder()
         self.by_key = {t.key(self.rig.vehicle): t for t in TOPICS}
         self.reports = {n: NodeReport(n) for n in NODE_ORDER}
@@ -139,28 +119,8 @@ class Supervisor:
         if msg is None:
             return
         self.to_disk.put((key, t.message, msg, time.time_ns()))  # JSON + MCAP off this thread
-        col = self.col
         with self.lock:
-            col.last_seen[label] = now
-            if t.message == "truth":
-                col.truth[msg["k"]] = msg
-                col.last_t = msg["t"]
-            elif t.message == "nav":
-                col.nav[msg["k"]] = msg
-            elif t.message == "command":
-                col.command[msg["k"]] = msg
-                col.last_err = (msg["ex"], msg["ey"], msg["ez"])
-            elif t.message == "applied":
-                col.applied[msg["k"]] = msg
-            elif t.message == "diag":
-                col.diag[msg["node"]] = msg
-            elif t.message == "param_event":
-                col.params.append(msg)
-            elif t.message == "rejected":
-                what = f"{t.node}: {msg['topic']} ({msg['reason']})"
-                col.rejected[what] = col.rejected.get(what, 0) + 1
-            elif t.message == "clock" and msg["stop"]:
-                col.clock_stop = True
+            self.col.ingest(t, msg, now)
 
     def on_alive(self, sample: Any) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -246,8 +206,8 @@ class Supervisor:
                 self.col.diag[name] = json.loads(final_diag_path(run_dir, name).read_text())
             except (OSError, ValueError):
                 pass
-        summary = _summary(self.scn, self.col, self.dec, self.reports,
-                           time.monotonic() - self.t_launch, run_dir)
+        summary = build_summary(self.scn, self.col, self.dec, self.reports,
+                                time.monotonic() - self.t_launch, run_dir)
         summary["interrupted"] = interrupted
         write_summary(run_dir, summary)
         return LaunchResult(run_dir, summary, self.reports)
@@ -300,7 +260,7 @@ class Supervisor:
             self._poll_exits()
             with self.lock:
                 seen = dict(col.last_seen)
-                if col.truth:
+                if col.started:
                     started = True
                 done = col.clock_stop
             if started and not done:
@@ -397,7 +357,7 @@ def _stop_all(procs: dict[str, subprocess.Popen], driver_grace: float = STOP_GRA
     _reap(rest, STOP_GRACE)
 
 
-def _progress(col: _Collector, lock: threading.Lock, wall: float,
+def _progress(col: Collector, lock: threading.Lock, wall: float,
               reports: dict[str, NodeReport]) -> None:
     with lock:
         t = col.last_t
@@ -407,71 +367,3 @@ def _progress(col: _Collector, lock: threading.Lock, wall: float,
     sys.stderr.write(f"\rt = {t:7.1f} s  {rtf:6.1f}x real time  error along {ex:+.3f} lateral "
                      f"{ey:+.3f} vertical {ez:+.3f} m  {bad}   ")
     sys.stderr.flush()
-
-
-def _summary(scn: Any, col: _Collector, dec: TopicDecoder, reports: dict[str, NodeReport],
-             wall: float, run_dir: Path) -> dict[str, Any]:
-    ks = sorted(col.truth)
-    out: dict[str, Any] = {"scenario": scn.name, "seed": scn.seed, "clock": scn.rig.clock}
-    cols: dict[str, np.ndarray] = {}
-    if ks:
-        t = np.array([col.truth[k]["t"] for k in ks])
-        cols["t"] = t
-        for name in ("x", "y", "z", "phi", "theta", "psi", "u", "v", "w", "p", "q", "r"):
-            cols[name] = np.array([col.truth[k][name] for k in ks])
-        ref = scn.reference.desired_array(t)
-        for name, v in ref.items():
-            if name != "t":
-                cols[f"ref_{name}"] = np.asarray(v)
-        nan = math.nan
-
-        def series(src: dict, field: str, default: float = nan) -> np.ndarray:
-            return np.array([src[k][field] if k in src else default for k in ks], dtype=float)
-
-        for f in ("x", "y", "z", "phi", "theta", "psi", "u", "q", "r", "vn", "ve", "vd"):
-            cols[f"meas_{f}"] = series(col.nav, f)
-        for f in ("n", "delta_s", "delta_r"):
-            cols[f"cmd_{f}"] = series(col.command, f)
-            cols[f"act_{f}"] = series(col.truth, f"act_{f}")
-        for f in ("ex", "ey", "ez", "h_u", "h_q", "h_r", "hf_u", "hf_q", "hf_r"):
-            cols[f] = series(col.command, f)
-        cols["status"] = series(col.command, "status", 0)
-        for ch in ("n", "s", "r"):
-            cols[f"lim_{ch}"] = series(col.applied, f"lim_{ch}", 0)
-        missing = [k for k in ks if k not in col.command]
-        s = summarize(scn, {k: (np.nan_to_num(v, nan=0.0) if k.startswith("cmd_") else v)
-                            for k, v in cols.items()})
-        out.update(s)
-        out["steps"] = {"truth": len(ks), "command": len(col.command),
-                        "applied": len(col.applied), "missing_command": len(missing)}
-        write_timeseries(run_dir, cols)
-    out["nodes"] = {n: {"pid": r.pid, "returncode": r.returncode, "failed": r.failed,
-                        "t_failed_s": r.t_failed, "t_failed_unix": r.t_failed_unix}
-                    for n, r in reports.items()}
-    out["failed_nodes"] = [n for n, r in reports.items() if r.failed]
-    out["drops"] = {"launcher_decode_errors": dict(dec.errors)}
-    for n, d in col.diag.items():
-        out["drops"][f"{n}"] = {k: v for k, v in d["counters"].items()
-                                if "error" in k or "drop" in k or "reject" in k or "timeout" in k}
-    out["node_stats"] = {n: d["stats"] for n, d in col.diag.items()}
-
-    def pct(node: str, name: str) -> dict[str, float]:
-        st = out["node_stats"].get(node, {})
-        return {q: st[f"{name}.{q}"] for q in ("p50", "p99", "max", "n") if f"{name}.{q}" in st}
-
-    out["latency"] = {  # seconds; wall clock only (lockstep has no real-time meaning)
-        "control_tick_lateness_s": pct("plant", "tick_lateness_s"),
-        "nav_to_can_frame_s": pct("driver", "latency_nav_to_can_s"),
-        "controller_reaction_s": pct("controller", "reaction_nav_to_command_s"),
-    }
-    out["node_counters"] = {n: d["counters"] for n, d in col.diag.items()}
-    # messages the nodes refused on their inputs (not signed by the rig), as reported on
-    # <node>/rejected (at most 20 a second each; the counters have every one)
-    out["rejected_inputs"] = dict(sorted(col.rejected.items()))
-    out["param_changes"] = [{k: e[k] for k in ("t", "k", "node", "who", "source", "outcome",
-                                               "version", "old", "new", "refused")}
-                            for e in sorted(col.params, key=lambda e: (e["k"], e["node"],
-                                                                       e["version"]))]
-    sim_t = float(cols["t"][-1]) if ks else 0.0
-    out["timing"] = {"wall_time_s": wall, "real_time_factor": sim_t / wall if wall else None}
-    return out

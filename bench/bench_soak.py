@@ -1,0 +1,129 @@
+"""Soak benchmark (issue 14): memory and timing of a long wall-clock run.
+
+`python bench/bench_soak.py [--seconds 600] [--every 5]`
+
+Runs `hil launch figure8 --clock wall` for ``--seconds`` (default 600) and samples the
+resident set size (VmRSS, /proc) of the launcher and of each of the four nodes every
+``--every`` seconds. The anchor is each process's own RSS at 2 minutes into the run (start-up
+allocations done): the target is at most 5 % growth from there to the end. Beside it, the
+plant's control-tick lateness per wall minute, from the run's ``summary.json``
+(``latency.control_tick_lateness_per_minute_s``): a lateness that creeps up over the run would
+show there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import write_section  # noqa: E402
+
+from hil.testing import as_sets, isolated_rig  # noqa: E402
+
+ANCHOR_S = 120.0
+
+
+def _rss_mib(pid: int) -> float | None:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=600.0)
+    ap.add_argument("--every", type=float, default=5.0)
+    ap.add_argument("--no-doc", action="store_true", help="print only")
+    args = ap.parse_args()
+    if args.seconds < ANCHOR_S + 60:
+        ap.error(f"--seconds must be at least {ANCHOR_S + 60:g} (anchor at {ANCHOR_S:g} s)")
+    tmp = Path(tempfile.mkdtemp(prefix="hil-soak-"))
+    out = tmp / "run"
+    rig = isolated_rig("soak")
+    cmd = [sys.executable, "-m", "hil", "launch", "figure8", "--clock", "wall", "--duration",
+           str(args.seconds), "--quiet", "--no-plots", "--json", "--out", str(out),
+           *sum((["--set", s] for s in as_sets(rig)), [])]
+    log = open(tmp / "launch.log", "wb")
+    launcher = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    pids: dict[str, int] = {}
+    while not pids and launcher.poll() is None:
+        try:
+            pids = json.loads((out / "pids.json").read_text() or "{}")
+        except (OSError, ValueError):
+            time.sleep(0.2)
+    procs = {"launcher": launcher.pid, **pids}
+    t0 = time.monotonic()
+    samples: dict[str, list[tuple[float, float]]] = {n: [] for n in procs}
+    while launcher.poll() is None:
+        t = time.monotonic() - t0
+        for name, pid in procs.items():
+            r = _rss_mib(pid)
+            if r is not None:
+                samples[name].append((t, r))
+        time.sleep(args.every)
+    log.close()
+    if launcher.returncode != 0:
+        print((tmp / "launch.log").read_text()[-3000:], file=sys.stderr)
+        return 1
+    summary = json.loads((out / "summary.json").read_text())
+
+    rows = []
+    worst = 0.0
+    for name, xs in samples.items():
+        after = [(t, r) for t, r in xs if t >= ANCHOR_S]
+        if len(after) < 2:
+            continue
+        anchor, end = after[0][1], after[-1][1]
+        start = xs[0][1]
+        peak = max(r for _, r in after)
+        growth = 100.0 * (end - anchor) / anchor
+        worst = max(worst, 100.0 * (peak - anchor) / anchor)
+        rows.append(f"| {name} | {start:.1f} | {anchor:.1f} | {end:.1f} | {peak:.1f} | "
+                    f"{growth:+.2f} % |")
+    lat = summary["latency"]
+    per_min = lat.get("control_tick_lateness_per_minute_s", [])
+    mrows = [f"| {int(r['minute'])}{' (partial)' if r.get('partial') else ''} | {int(r['n'])} | "
+             f"{1e3 * r['p50']:.3f} | {1e3 * r['p99']:.3f} | {1e3 * r['max']:.2f} |"
+             for r in per_min]
+    tot = lat["control_tick_lateness_s"]
+    body = f"""
+`python bench/bench_soak.py --seconds {args.seconds:g}`: one `hil launch figure8 --clock wall`
+of {args.seconds:g} s (total RMS {summary['table1_rms_m']['total']:.4f} m, {summary['steps']['truth']}
+steps, {summary['steps']['missing_command']} without a command), the resident set size (VmRSS)
+of every process sampled every {args.every:g} s. Anchor: each process's own RSS at
+{ANCHOR_S:g} s into the run; target at most 5 % growth after it.
+
+| process | RSS at start, MiB | at {ANCHOR_S:g} s (anchor) | at the end | peak after the anchor | end vs anchor |
+|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+Largest rise of any process above its anchor (peak): **{worst:.2f} %** (target <= 5 %).
+
+Control-tick lateness of the plant's 10 Hz timer per wall minute (`summary.json`
+`latency.control_tick_lateness_per_minute_s`), ms; the whole run: p50
+{1e3 * tot['p50']:.3f}, p99 {1e3 * tot['p99']:.3f}, max {1e3 * tot['max']:.2f} over
+{int(tot['n'])} ticks.
+
+| minute | ticks | p50 | p99 | max |
+|---|---|---|---|---|
+{chr(10).join(mrows)}
+"""
+    print(body)
+    if not args.no_doc:
+        write_section("soak", f"Long wall-clock run ({args.seconds:g} s): memory and "
+                      f"tick lateness", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
