@@ -13,6 +13,12 @@ split the interval at their exact time. The ESC temperature (a first-order therm
 by I²) is integrated with the mean of I² over each interval: nearly, not exactly,
 step-size independent (its time constant is a minute).
 
+Hardware ceilings, as an ESC configured for the vehicle has them: ``esc_n_max`` (the speed it
+goes to at most), ``esc_reverse`` (False: forward only, a negative setpoint means 0) and its
+own ramp (``actuators.thruster_rate``); a servo stops at ``actuators.fin_max`` and slews at
+``actuators.fin_rate``. A command beyond them is obeyed only up to them (counted as
+``rx.esc.clamped_speed`` / ``rx.esc.clamped_direction``), whoever sent it.
+
 Device watchdog: a device that hears no valid command for ``watchdog_timeout`` (counted from
 boot, the first call, if it never heard one) goes to its safe setpoint (0 rpm, fin 0; the
 output follows with the device's own dynamics) and sets its ``Fault_Watchdog`` bit until a
@@ -174,6 +180,8 @@ class DeviceConfig:
     """
 
     actuators: ActuatorParams = ActuatorParams()
+    esc_n_max: float = math.inf  # rev/min the ESC is configured to reach at most
+    esc_reverse: bool = True  # False: a forward-only ESC (a negative setpoint means 0)
     esc_status_period: float = 0.02
     fin_status_period: float = 0.02
     watchdog_timeout: float = 0.5
@@ -195,6 +203,11 @@ class DeviceConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.actuators, ActuatorParams):
             raise DeviceConfigError(f"actuators must be an ActuatorParams, got {self.actuators!r}")
+        if not isinstance(self.esc_reverse, bool):
+            raise DeviceConfigError(f"esc_reverse must be true or false, got "
+                                    f"{self.esc_reverse!r}")
+        object.__setattr__(self, "esc_n_max", _number("esc_n_max", self.esc_n_max,
+                                                      positive=True, allow_inf=True))
         for name in ("esc_status_period", "fin_status_period", "watchdog_timeout",
                      "voltage_nominal", "rpm_ref", "thermal_tau"):
             object.__setattr__(self, name, _number(name, getattr(self, name), positive=True))
@@ -339,7 +352,8 @@ class DeviceBank:
         self._late: list[tuple[float, int, str, list[WireFrame]]] = []
         self._late_seq = 0
         self._t: float | None = None
-        names = ["rx.heartbeat", "rx.ignored"]
+        names = ["rx.heartbeat", "rx.ignored", "rx.esc.clamped_direction",
+                 "rx.esc.clamped_speed"]
         if self._fallback is None:
             names.append("rx.foreign")
         for d in DEVICES:
@@ -561,12 +575,29 @@ class DeviceBank:
             if dev.fault.mode == "bus_silence":
                 c[f"rx.{dev.name}.silenced"] += 1
                 continue
-            dev.setpoint = value if enable else 0.0
+            value = self._ceiling(dev, value) if enable else 0.0
+            dev.setpoint = value
             dev.expired = False
             dev.wd_at = t + self._cfg.watchdog_timeout
             c[f"rx.{dev.name}.commands"] += 1
             first = first or dev.name
         return first
+
+    def _ceiling(self, dev: _Device, value: float) -> float:
+        """A setpoint as the device hardware takes it: a forward-only ESC makes a reverse
+        one 0, and no ESC goes past the speed it is configured for (a servo's mechanical
+        stop is in its dynamics). Counted: obeying a command beyond them is what a second
+        transmitter on the bus would get."""
+        cfg = self._cfg
+        if dev.name != "esc" or not math.isfinite(value):
+            return value
+        if value < 0.0 and not cfg.esc_reverse:
+            self._c["rx.esc.clamped_direction"] += 1
+            return 0.0
+        if abs(value) > cfg.esc_n_max:
+            self._c["rx.esc.clamped_speed"] += 1
+            return math.copysign(cfg.esc_n_max, value)
+        return value
 
     def poll(self, t: float) -> list[tuple[int, bytes]]:
         """Advance to ``t`` and return the status frames due by then, oldest first, as

@@ -42,6 +42,7 @@ channel ramp down at its rate limit (a step would break the rate limit).
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from numbers import Real
 from typing import Any, Mapping, NamedTuple
@@ -102,6 +103,19 @@ _isfinite = math.isfinite
 # A poll within this of a deadline counts as on it: float time grids do not add up exactly
 # (3 * 0.1 != 0.3), and a shell polling on its own grid must not miss a slot by 1e-17 s.
 _EPS = 1e-9  # s
+
+
+BUS_CONFLICT_POLICIES = ("neutral", "report")
+# the status plausibility check: a device's status may move as fast as the device can over
+# the time since its previous one plus this much (delivery jitter: a status sampled late and
+# the next on time), and a little more (a fraction of the limit) for sensor noise
+STATUS_SLACK_S = 0.1
+STATUS_TOLERANCE = 0.02
+# a status stream whose rolling counter jumped this often in its last COUNTER_WINDOW frames
+# is implausible (a lost frame now and then jumps it once; two senders interleaved, nearly
+# every frame)
+COUNTER_JUMPS = 4
+COUNTER_WINDOW = 16
 
 
 class DriverConfigError(ValueError):
@@ -179,6 +193,16 @@ class DriverConfig:
     a stalled driver must not replay the commands queued meanwhile (``inf``: no bound);
     ``fin_mix``: FIN1..4 rows of (coefficient on δ_s, on δ_r), default the
     codec's mixing. Limits must stay within :func:`hardware_ceilings`.
+
+    ``on_bus_conflict``: what the driver does when a frame only it may send (its command
+    ids, its heartbeat, its node id) comes from the bus — another transmitter is commanding
+    its devices: ``neutral`` (default) latches the conflict, refuses every later command
+    (``rejected.bus_conflict``) and ramps to neutral as on a stop; ``report`` only counts and
+    flags it. ``status_n_max`` (rev/min), ``status_ndot_max`` (rev/min/s), ``status_fin_max``
+    (rad), ``status_fin_rate`` (rad/s): what the devices can physically do (inf: unchecked);
+    a status beyond them, or moving faster than them since the device's previous status, is
+    implausible and not used (``feedback.implausible``), as is a status stream whose rolling
+    counter jumps too often (two senders interleaved).
     """
 
     thruster: ThrusterLimits = ThrusterLimits()
@@ -189,6 +213,11 @@ class DriverConfig:
     neutral_period: float = 0.1
     max_command_age: float = 0.25  # s: 2.5 control periods
     fin_mix: tuple[tuple[float, float], ...] = DEFAULT_FIN_MIX
+    on_bus_conflict: str = "neutral"
+    status_n_max: float = math.inf
+    status_ndot_max: float = math.inf
+    status_fin_max: float = math.inf
+    status_fin_rate: float = math.inf
 
     def __post_init__(self) -> None:
         if not isinstance(self.thruster, ThrusterLimits):
@@ -215,6 +244,14 @@ class DriverConfig:
             raise DriverConfigError(f"max_command_age must be > 0 s or inf, got {age!r}")
         object.__setattr__(self, "max_command_age", float(age))
         object.__setattr__(self, "fin_mix", _check_mix(self.fin_mix))
+        if self.on_bus_conflict not in BUS_CONFLICT_POLICIES:
+            raise DriverConfigError(f"on_bus_conflict must be one of {BUS_CONFLICT_POLICIES}, "
+                                    f"got {self.on_bus_conflict!r}")
+        for name in ("status_n_max", "status_ndot_max", "status_fin_max", "status_fin_rate"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, Real) or not float(v) > 0.0:
+                raise DriverConfigError(f"{name} must be > 0 or inf, got {v!r}")
+            object.__setattr__(self, name, float(v))
 
     @property
     def neutral_time(self) -> float:
@@ -502,18 +539,26 @@ class ActuatorDriver:
         self._rx_t: list[float | None] = [None] * 5
         self._rx_sig: list[Any] = [None] * 5  # drivers.protocol.Status per device
         self._rx_fault = [False] * 5
+        # the plausibility check: (t, value, counter) of each device's last status, used or
+        # not, and whether each of its last COUNTER_WINDOW counters jumped
+        self._rx_last: list[tuple[float, float | None, int | None] | None] = [None] * 5
+        self._jumps: list[deque[bool]] = [deque(maxlen=COUNTER_WINDOW) for _ in range(5)]
+        self._halt_reason = "stopped"
+        self._conflict_t: float | None = None
+        self._sent: dict[tuple[int, bool], deque] = {}  # own frames released, to know echoes
 
         names = [
             "commands.received", "commands.accepted", "commands.seq_gap",
             "rejected.absent", "rejected.type", "rejected.nonfinite", "rejected.out_of_range",
             "rejected.time",
             "rejected.stale_seq", "rejected.bad_seq", "rejected.stale_age", "rejected.bad_age",
-            "rejected.stopped",
+            "rejected.stopped", "rejected.bus_conflict", "bus.conflict_frames", "bus.echoes",
             "frames.produced", "frames.command", "frames.neutral", "frames.heartbeat",
             "frames.sent", "frames.dropped_jitter",
             "watchdog.trips", "watchdog.neutral_commands", "watchdog.recoveries",
             "limiter.resyncs", "stops",
             "feedback.accepted", "feedback.rejected", "feedback.ignored",
+            "feedback.implausible",
         ]
         names += [f"limits.{ch}.{_limit_name(bit)}" for ch in CHANNELS for bit in _LIMIT_BITS]
         self._c: dict[str, int] = dict.fromkeys(names, 0)
@@ -638,7 +683,7 @@ class ActuatorDriver:
         c = self._c
         c["commands.received"] += 1
         if self._stopped:
-            return self._reject(t, "stopped", (False, False, False), seq)
+            return self._reject(t, self._halt_reason, (False, False, False), seq)
         if not (type(t) is float and type(n) is float and type(delta_s) is float
                 and type(delta_r) is float and _isfinite(t) and _isfinite(n)
                 and _isfinite(delta_s) and _isfinite(delta_r)):
@@ -792,6 +837,13 @@ class ActuatorDriver:
         out = [OutFrame(r.t_release, r.payload[3], r.payload[0], r.payload[1], r.t_submit,
                         r.payload[2]) for r in rel] + now
         c["frames.sent"] += len(out)
+        sent = self._sent
+        for f in out:  # an interface that echoes our own frames back is not a second sender
+            key = (f.arbitration_id, f.is_extended_id)
+            d = sent.get(key)
+            if d is None:
+                d = sent[key] = deque(maxlen=4)
+            d.append(f.data)
         return out
 
     def _submit(self, t: float, frames: list, kind: str) -> None:
@@ -827,14 +879,23 @@ class ActuatorDriver:
         """From ``t`` on, neutral whatever the commands say, as the watchdog sends it (through
         the limiter, re-sent every ``neutral_period`` by :meth:`poll`): the end of a run, or
         a lost supervisor. Later commands are refused as ``stopped``."""
-        if self._stopped:
+        if self._c["stops"]:
             return
-        self._stopped = True
         self._c["stops"] += 1
+        self._halt(t, "stopped")
+
+    def _halt(self, t: float, reason: str) -> None:
+        if not self._stopped:
+            self._stopped, self._halt_reason = True, reason
         if not self._tripped:
             self._tripped = True
             self._neutral(t)
         self._update_state(t)
+
+    @property
+    def bus_conflict(self) -> float | None:
+        """When another transmitter was first heard on the driver's own ids (None: never)."""
+        return self._conflict_t
 
     @property
     def at_neutral(self) -> bool:
@@ -872,7 +933,7 @@ class ActuatorDriver:
             self._state = DriverState.ACTIVE
 
     def _device_problem(self, t: float) -> bool:
-        if any(self._rx_fault):
+        if any(self._rx_fault) or self._conflict_t is not None:
             return True
         limit = self._cfg.status_timeout
         return any(rt is not None and t - rt > limit for rt in self._rx_t)
@@ -907,17 +968,77 @@ class ActuatorDriver:
             ev = RxEvent("ignored")
             self.last_event = ev
             return ev
+        if cod.is_own(arbitration_id, ext):
+            ev = self._own_frame(t, arbitration_id, data, ext)
+            self.last_event = ev
+            return ev
         ev = cod.decode(t, arbitration_id, data, ext)
+        st = ev.status
+        if st is not None:
+            why = self._implausible(t, st)
+            if why is not None:
+                key = f"feedback.implausible.{_DEVICES[st.device]}.{why}"
+                c[key] = c.get(key, 0) + 1
+                ev = RxEvent("implausible", None, ev.heard)
+                st = None
         self.last_event = ev
         key = "feedback." + ev.outcome
         c[key] = c.get(key, 0) + 1
-        st = ev.status
         if st is not None:
             idx = st.device
             self._rx_t[idx] = t
             self._rx_sig[idx] = st
             self._rx_fault[idx] = st.fault
         return ev
+
+    def _own_frame(self, t: float, arbitration_id: int, data: bytes, ext: bool) -> RxEvent:
+        """A frame on one of the driver's own ids that it did not just send: a second
+        transmitter commands its devices (``bus_conflict``, policy ``on_bus_conflict``)."""
+        c = self._c
+        try:
+            echo = bytes(data) in self._sent.get((arbitration_id, ext), ())
+        except (TypeError, ValueError):
+            echo = False
+        if echo:
+            c["bus.echoes"] += 1
+            return RxEvent("echo")
+        c["bus.conflict_frames"] += 1
+        if self._conflict_t is None:
+            self._conflict_t = t
+            if self._cfg.on_bus_conflict == "neutral":
+                self._halt(t, "bus_conflict")
+            else:
+                self._update_state(t)
+        return RxEvent("conflict")
+
+    def _implausible(self, t: float, st: Any) -> str | None:
+        """Why a decoded status cannot be the device's own (None: it can): a rolling counter
+        that keeps jumping, a value past what the device can reach, or one that moved faster
+        than the device can since its previous status."""
+        i = st.device
+        prev = self._rx_last[i]
+        v = st.values[0] if st.values else None
+        self._rx_last[i] = (t, v, st.counter)
+        if st.counter is not None and st.counter_modulo and prev is not None \
+                and prev[2] is not None:
+            jumps = self._jumps[i]
+            jumps.append((st.counter - prev[2]) % st.counter_modulo != 1)
+            if sum(jumps) >= COUNTER_JUMPS:
+                return "counter"
+        if v is None or not _isfinite(v):
+            return None
+        cfg = self._cfg
+        if i == 0:
+            vmax, rate, tol = cfg.status_n_max, cfg.status_ndot_max, cfg.thruster.n_max
+        else:
+            vmax, rate, tol = cfg.status_fin_max, cfg.status_fin_rate, cfg.fins.delta_max
+        tol *= STATUS_TOLERANCE
+        if abs(v) > vmax + tol:
+            return "range"
+        if rate < math.inf and prev is not None and prev[1] is not None \
+                and abs(v - prev[1]) > rate * (max(0.0, t - prev[0]) + STATUS_SLACK_S) + tol:
+            return "rate"
+        return None
 
     def feedback(self, t: float) -> Feedback:
         """The latest status of every device, with ages and stale flags at time ``t`` (s)."""

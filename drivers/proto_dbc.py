@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 from drivers.codec import (
+    COUNTER_MODULO,
     FrameDecoder,
     FrameEncoder,
     fin_command_name,
@@ -56,6 +57,9 @@ class DbcDriverCodec(DriverCodec):
         self.dec = FrameDecoder(self.enc.database)
         self.counters = self.dec.counters
         self._heard = _status_ids()
+        db = self.enc.database
+        self._own = frozenset(db.get_message_by_name(m).frame_id for m in (
+            "ESC_Command", *(fin_command_name(i) for i in (1, 2, 3, 4)), "Driver_Heartbeat"))
         self._names = {fin_status_name(i): i for i in (1, 2, 3, 4)}
         self._names["ESC_Status"] = 0
         from drivers.codec import hardware_ceilings, wire_field
@@ -90,6 +94,12 @@ class DbcDriverCodec(DriverCodec):
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
         return not is_extended_id  # the catch-all: unknown standard ids are counted here
 
+    def is_own(self, arbitration_id: int, is_extended_id: bool) -> bool:
+        try:
+            return not is_extended_id and arbitration_id in self._own
+        except TypeError:
+            return False
+
     def decode(self, t: float, arbitration_id: int, data: bytes,
                is_extended_id: bool) -> RxEvent:
         d = self.dec.decode(arbitration_id, data, t, is_extended_id)
@@ -110,7 +120,8 @@ class DbcDriverCodec(DriverCodec):
         else:
             values = (sig["Angle"],)
             faults = tuple(sig[k] for k in FIN_FAULT_SIGNALS)
-        return RxEvent("accepted", Status(idx, values, faults, any(faults)), heard)
+        return RxEvent("accepted", Status(idx, values, faults, any(faults), sig["Counter"],
+                                          COUNTER_MODULO), heard)
 
     def rx_counters(self) -> dict[str, int]:
         return dict(self.dec.counters)

@@ -317,6 +317,14 @@ class DroneCanDriverCodec(DriverCodec):
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
         return bool(is_extended_id)
 
+    def is_own(self, arbitration_id: int, is_extended_id: bool) -> bool:
+        """Any frame from this driver's node id (a node-id conflict, in DroneCAN's terms)."""
+        try:
+            return bool(is_extended_id) and split_id(int(arbitration_id))[2] == \
+                self.cfg.driver_node_id
+        except (TypeError, ValueError, OverflowError):
+            return False
+
     def decode(self, t: float, arbitration_id: int, data: bytes,
                is_extended_id: bool) -> RxEvent:
         c = self.counters

@@ -62,6 +62,8 @@ PACKET = {"SET_DUTY": 0, "SET_CURRENT": 1, "SET_CURRENT_BRAKE": 2, "SET_RPM": 3,
           "STATUS": 9, "STATUS_2": 14, "STATUS_3": 15, "STATUS_4": 16, "STATUS_5": 27,
           "STATUS_6": 58}
 BROADCAST = 255
+_COMMANDS = frozenset(PACKET[k] for k in ("SET_DUTY", "SET_CURRENT", "SET_CURRENT_BRAKE",
+                                          "SET_RPM"))
 _I32 = struct.Struct(">i")
 _STATUS = struct.Struct(">ihh")
 _STATUS_4 = struct.Struct(">hhhh")
@@ -227,6 +229,11 @@ class VescDriverCodec(DriverCodec):
 
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
         return _split(arbitration_id, is_extended_id) is not None
+
+    def is_own(self, arbitration_id: int, is_extended_id: bool) -> bool:
+        """A command to the controller (SET_DUTY / CURRENT / CURRENT_BRAKE / RPM)."""
+        sp = _split(arbitration_id, is_extended_id)
+        return sp is not None and sp[1] == self.cfg.controller_id and sp[0] in _COMMANDS
 
     def decode(self, t: float, arbitration_id: int, data: bytes,
                is_extended_id: bool) -> RxEvent:

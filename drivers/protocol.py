@@ -97,12 +97,16 @@ class Status(NamedTuple):
     of them None if the protocol has not carried it yet; ``faults`` = (overtemp, overcurrent,
     undervoltage, stall, watchdog). ``device`` 1..4 (fin): ``values`` = (angle rad,);
     ``faults`` = (stuck, overload, watchdog). ``fault``: the device reports a fault, named in
-    ``faults`` or not (e.g. a DroneCAN node whose health is not OK)."""
+    ``faults`` or not (e.g. a DroneCAN node whose health is not OK). ``counter`` (mod
+    ``counter_modulo``): the status frame's rolling counter, for protocols that carry one
+    (the DBC's 4 bits): the driver's plausibility check looks at how it advances."""
 
     device: int
     values: tuple[float | None, ...]
     faults: tuple[bool, ...]
     fault: bool
+    counter: int | None = None  # the frame's rolling counter, where the protocol has one
+    counter_modulo: int = 0
 
 
 class RxEvent(NamedTuple):
@@ -196,6 +200,12 @@ class DriverCodec(abc.ABC):
 
     @abc.abstractmethod
     def claims(self, arbitration_id: int, is_extended_id: bool) -> bool:
+        ...
+
+    @abc.abstractmethod
+    def is_own(self, arbitration_id: int, is_extended_id: bool) -> bool:
+        """A frame only this driver may send (its commands, its heartbeat, its node id):
+        heard from the bus, another transmitter is on it (never raises)."""
         ...
 
     @abc.abstractmethod

@@ -625,13 +625,14 @@ def test_feedback_from_status_frames_ages_and_stale():
     assert not fb.any_stale and not fb.any_fault
     fb = drv.feedback(0.6)
     assert fb.age == pytest.approx((0.6,) * 5) and all(fb.stale)
-    # a corrupted frame is rejected and counted; our own command frames are ignored
+    # a corrupted frame is rejected and counted; a command frame the driver did not send
+    # is another transmitter on its ids (tests/test_bus_conflict.py)
     fid, data = enc.encode_esc_status(10.0, 0, 0, 0)
     bad = bytes(data[:7]) + bytes([data[7] ^ 1])
     assert drv.on_frame(0.7, fid, bad) is None
     assert drv.counters["rx.bad_checksum"] == 1
     assert drv.on_frame(0.7, *enc.encode_esc_command(0.0, True)) is None
-    assert drv.counters["feedback.ignored"] == 1
+    assert drv.counters["bus.conflict_frames"] == 1 and drv.bus_conflict == 0.7
     assert drv.on_frame(0.7, 0x7FF, bytes(8)) is None
     assert drv.counters["feedback.rejected"] == 2
 

@@ -216,7 +216,7 @@ def test_dronecan_foreign_nodes_and_garbage_are_counted_never_feedback():
             drv.receive(0.5, f.message_id, bytes(f.bytes), True)
     rng = random.Random(7)
     for _ in range(3000):  # garbage: random extended ids of other nodes, random payloads
-        src = rng.choice([n for n in range(0, 128) if n not in (20, 21)])
+        src = rng.choice([n for n in range(0, 128) if n not in (10, 20, 21)])  # 10: ours
         aid = (rng.randrange(32) << 24) | (rng.randrange(1 << 16) << 8) | src
         drv.receive(0.5, aid, bytes(rng.randrange(256) for _ in range(rng.randrange(9))), True)
     for _ in range(3000):  # garbage from our own nodes' ids: CRC, toggle, DSDL catch it
@@ -239,6 +239,10 @@ def test_dronecan_foreign_nodes_and_garbage_are_counted_never_feedback():
     # health; the measured values never come from garbage
     assert after.n == before.n and after.fin_angles == before.fin_angles
     assert after.voltage == before.voltage
+    assert c["bus.conflict_frames"] == 0 and drv.bus_conflict is None
+    # a frame from the driver's own node id (10) is another node on it: a node-id conflict
+    drv.receive(0.6, (16 << 24) | (DTID["NodeStatus"] << 8) | 10, bytes(8), True)
+    assert drv.counters["bus.conflict_frames"] == 1 and drv.bus_conflict == 0.6
 
 
 def test_dronecan_devices_ignore_other_nodes_commands():
@@ -333,12 +337,13 @@ def test_vesc_foreign_ids_and_garbage_never_feedback():
         n += 1
     for length in range(8):  # our id, STATUS too short: rejected, counted
         drv.receive(0.5, (9 << 8) | 1, bytes(length), True)
-    drv.receive(0.5, (3 << 8) | 1, bytes(4), True)  # another master's SET_RPM: not feedback
+    assert drv.bus_conflict is None
+    drv.receive(0.5, (3 << 8) | 1, bytes(4), True)  # another master's SET_RPM: a conflict
     after = drv.feedback(0.5)
     c = drv.counters
     assert c["rx.vesc.foreign_id"] - c0["rx.vesc.foreign_id"] == n
     assert c["rx.vesc.bad_length"] - c0["rx.vesc.bad_length"] == 8
-    assert c["rx.vesc.ignored"] - c0["rx.vesc.ignored"] == 1
+    assert c["bus.conflict_frames"] == 1 and drv.bus_conflict == 0.5
     assert after.n == before.n and after.voltage == before.voltage
 
 

@@ -36,6 +36,8 @@ def test_lockstep_rig_matches_sim_and_reruns_identically(tmp_path):
     assert ra == rb  # lockstep is deterministic across processes
     assert abs(ra["total"] - sim["table1_rms_m"]["total"]) <= 0.02
     assert a.summary["steps"]["missing_command"] == 0
+    drv = a.summary["node_counters"]["driver"]  # the devices' own statuses are plausible
+    assert drv["feedback.implausible"] == 0 and drv["bus.conflict_frames"] == 0
     # the recording holds every topic and the CAN frames, decoded
     topics = {}
     for topic, _, msg in read_mcap(tmp_path / "a" / "run.mcap"):
@@ -170,8 +172,11 @@ def test_wall_rig_tracks_like_sim(tmp_path):
     assert lat["nav_to_can_frame_s"]["n"] > 500
     for k in ("control_tick_lateness_s", "nav_to_can_frame_s"):
         assert 0 <= lat[k]["p50"] <= lat[k]["p99"] <= lat[k]["max"]
+    drv = res.summary["node_counters"]["driver"]
+    assert drv["feedback.implausible"] == 0 and drv["feedback.accepted"] > 1000
     rows = lat["control_tick_lateness_per_minute_s"]  # the plant's, a row per wall minute
-    assert rows[0]["minute"] == 0 and rows[0]["n"] >= 500 and "partial" not in rows[0]
+    assert rows[0]["minute"] == 0 and rows[0]["n"] >= 500
+    assert all("partial" not in r for r in rows[:-1]) and rows[-1].get("partial") == 1.0
     assert sum(r["n"] for r in rows) == lat["control_tick_lateness_s"]["n"]
     assert max(r["max"] for r in rows) == lat["control_tick_lateness_s"]["max"]
 
@@ -473,3 +478,39 @@ def test_hil_recover_rebuilds_a_cut_run_from_its_recording(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hil", "recover", str(tmp_path / "nothing")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "not a rig run directory" in r.stderr
+
+
+def test_a_foreign_transmitter_on_the_drivers_can_ids_is_caught_and_neutral_follows(tmp_path):
+    """A second sender on the command ids used to be obeyed (ESC to -1,798 rpm with sign =
+    forbid) and went unnoticed. Now the driver raises bus_conflict (policy neutral: it refuses
+    the controller from then on and ramps to rest), the devices obey nothing past their
+    hardware (a forward-only ESC at most n_max), and the run says so (exit status not ok)."""
+    from drivers.codec import FrameEncoder
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.config import BusConfig
+
+    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
+    run_dir = tmp_path / "run"
+    _wait_sim_time(run_dir, 3.0)
+    t_attack = time.time()
+    forger = FrameEncoder()
+    with open_bus(BusConfig.from_dict({**scn.rig.can, "pace": False})) as bus:
+        for _ in range(20):  # 20 frames at 50 Hz: a second master on the ESC's command id
+            bus.send(*forger.encode_esc_command(-1798.0, True))
+            bus.send(*forger.encode_esc_command(1990.0, True))
+            time.sleep(0.02)
+    th.join(timeout=120)
+    res = out["res"]
+    s = res.summary
+    assert not res.ok and s["failed_nodes"] == []  # no node failed: the run is not to trust
+    assert s["bus_conflict"]["frames"] >= 1 and s["bus_conflict"]["policy"] == "neutral"
+    assert 0 < s["bus_conflict"]["t_first_s"] < 20.0
+    drv, dev = s["node_counters"]["driver"], s["node_counters"]["devices"]
+    assert drv["rejected.bus_conflict"] >= 50  # the rest of the run's commands
+    assert dev["rx.esc.clamped_direction"] >= 1 and dev["rx.esc.clamped_speed"] >= 1
+    assert "BUS CONFLICT" in (run_dir / "driver.log").read_text()
+    esc = _can_after(run_dir, t_attack - 5.0, "ESC_Status")
+    assert esc and min(sig["RPM"] for _, sig in esc) >= 0.0  # never reversed
+    assert max(sig["RPM"] for _, sig in esc) <= 1525.0 + 1.0  # never past its ceiling
+    cmds = _can_after(run_dir, t_attack + 1.0, "ESC_Command")  # the driver's, after it
+    assert cmds and cmds[-1][1]["RPM_Setpoint"] == 0.0  # it ended at rest

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 import time
 from pathlib import Path
@@ -143,6 +144,8 @@ class DriverNode(RigNode):
                 self.capture.write(f, rx=True)
             with self.lock:
                 ev = self.drv.receive(t_end_step, f.arbitration_id, f.data, f.is_extended_id)
+                if ev.outcome == "conflict" and self.drv.counters["bus.conflict_frames"] == 1:
+                    self._report_conflict(f.arbitration_id, f.is_extended_id)
             if ev.heard is not None:
                 seen.add(ev.heard)
                 if seen >= STATUS_IDS:
@@ -160,13 +163,24 @@ class DriverNode(RigNode):
                 self.capture.write(f, rx=True)
             with self.lock:
                 now = self.clock.now()
-                self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
+                ev = self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
+                if ev.outcome == "conflict" and self.drv.counters["bus.conflict_frames"] == 1:
+                    self._report_conflict(f.arbitration_id, f.is_extended_id)
                 fb = None
                 if now - self.last_fb >= FEEDBACK_PERIOD:
                     self.last_fb = now
                     fb = self.drv.feedback(now).as_message(now)
             if fb is not None:
                 self.node.publish("feedback", fb)
+
+    def _report_conflict(self, arbitration_id: int, ext: bool) -> None:
+        policy = self.drv.config.on_bus_conflict
+        ident = f"0x{arbitration_id:08X}" if ext else f"0x{arbitration_id:03X}"
+        print(f"driver: BUS CONFLICT at t = {self.drv.bus_conflict:.3f} s: frame {ident} on the "
+              f"driver's own ids, not sent by it — another transmitter commands the devices; "
+              f"policy {policy!r}"
+              + (": commands refused, ramping to neutral" if policy == "neutral" else ""),
+              file=sys.stderr, flush=True)
 
     # -- the lifecycle ------------------------------------------------------------------------
     def activate(self) -> None:
@@ -248,6 +262,8 @@ class DriverNode(RigNode):
         assert self.bus is not None
         with self.lock:
             self.node.counters.update(self.drv.counters)
+            if self.drv.bus_conflict is not None:
+                self.node.stats["bus_conflict_t"] = self.drv.bus_conflict
             self.node.stats.update({f"bus.{k}": v for k, v in self.bus.stats().items()})
             self.node.stats.update(self.latencies.percentiles("latency_nav_to_can_s"))
             self.node.stats.update(self.arrivals.percentiles("latency_nav_to_driver_s"))

@@ -199,6 +199,11 @@ def build_summary(scn: Any, col: Collector, dec: TopicDecoder, nodes: Mapping[st
     if per_minute is not None:  # the plant's own, one row per wall minute of the run
         out["latency"]["control_tick_lateness_per_minute_s"] = per_minute
     out["node_counters"] = {n: d["counters"] for n, d in col.diag.items()}
+    drv = col.diag.get("driver", {})
+    frames = drv.get("counters", {}).get("bus.conflict_frames", 0)
+    if frames:  # another transmitter on the driver's own CAN ids (drivers/driver.py)
+        out["bus_conflict"] = {"frames": frames, "t_first_s": drv["stats"].get("bus_conflict_t"),
+                               "policy": scn.rig.driver.get("on_bus_conflict", "neutral")}
     # messages the nodes refused on their inputs (not signed by the rig), as reported on
     # <node>/rejected (at most 20 a second each; the counters have every one)
     out["rejected_inputs"] = dict(sorted(col.rejected.items()))

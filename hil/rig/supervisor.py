@@ -67,7 +67,8 @@ class LaunchResult:
 
     @property
     def ok(self) -> bool:
-        return not any(n.failed for n in self.nodes.values()) and not self.summary.get("diverged")
+        return not any(n.failed for n in self.nodes.values()) and not self.summary.get(
+            "diverged") and "bus_conflict" not in self.summary
 
 
 HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
