@@ -176,11 +176,12 @@ class DriverNode(RigNode):
     def _report_conflict(self, arbitration_id: int, ext: bool) -> None:
         policy = self.drv.config.on_bus_conflict
         ident = f"0x{arbitration_id:08X}" if ext else f"0x{arbitration_id:03X}"
-        print(f"driver: BUS CONFLICT at t = {self.drv.bus_conflict:.3f} s: frame {ident} on the "
-              f"driver's own ids, not sent by it — another transmitter commands the devices; "
-              f"policy {policy!r}"
-              + (": commands refused, ramping to neutral" if policy == "neutral" else ""),
-              file=sys.stderr, flush=True)
+        sys.stderr.write(
+            f"driver: BUS CONFLICT at t = {self.drv.bus_conflict:.3f} s: frame {ident} on the "
+            f"driver's own ids, not sent by it — another transmitter commands the devices; "
+            f"policy {policy!r}"
+            + (": commands refused, ramping to neutral\n" if policy == "neutral" else "\n"))
+        sys.stderr.flush()
 
     # -- the lifecycle ------------------------------------------------------------------------
     def activate(self) -> None:
