@@ -12,7 +12,6 @@ from drivers.driver import DriverConfig
 from drivers.jitter import JitterConfig
 from drivers.protocol import Profile, make_profile
 
-
 # the ESC's own ramp, as configured for the vehicle: headroom over the driver's rate limit, so
 # that it never shapes a command the driver sent (a 10 Hz staircase of setpoints at the limit
 # asks a 0.3 s lag for about 1.3x the limit just after each step), yet bounds what a foreign
