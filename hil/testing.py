@@ -18,12 +18,12 @@ import socket
 import tempfile
 import time
 from pathlib import Path
-from typing import IO, Callable, TypeVar
+from typing import IO, Any, Callable, Mapping, TypeVar
 
 from hil.transport.can.config import unique_udp_channel
 
 __all__ = ["reserve_ports", "free_tcp_base", "free_udp_port", "isolated_rig", "as_sets",
-           "wait_for"]
+           "wait_for", "can_flood"]
 
 T = TypeVar("T")
 
@@ -105,3 +105,45 @@ def wait_for(check: Callable[[], T], timeout: float, what: str, poll: float = 0.
         if time.monotonic() >= end:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
         time.sleep(poll)
+
+
+def can_flood(can: Mapping[str, Any], load: float, seconds: float, seed: int = 0,
+              avoid: Callable[[int], bool] | None = None) -> dict[str, float]:
+    """Junk on a rig's CAN bus: random standard-id frames (random length and payload) sent
+    back to back at ``load`` x the bus's bitrate for ``seconds``, none on an id ``avoid``
+    says is the rig's own (by default the ids of the rig's DBC). Returns what was sent:
+    ``frames``, ``bits``, ``seconds`` and the ``load`` achieved (a fraction of the bitrate).
+    Bounded: it stops after ``seconds`` whatever the pace. Run it in its own process for a
+    load the sender's Python must keep up with (about 7,000 frames/s at 1 Mbit/s)."""
+    from drivers.bustiming import frame_bits
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.config import BusConfig
+
+    if not 0.0 < load <= 1.0:
+        raise ValueError(f"load must be in (0, 1], got {load!r}")
+    if avoid is None:
+        from drivers.codec import load_database
+
+        ids = {m.frame_id for m in load_database().messages}
+
+        def avoid(i: int) -> bool:
+            return i in ids
+
+    base = BusConfig.from_dict(dict(can))
+    rng = random.Random(seed)
+    pool = [i for i in range(0x800) if not avoid(i)]
+    bits = frames = 0
+    # paced at load x the bitrate: the sender's own share of the bus
+    with open_bus(BusConfig.from_dict({**dict(can), "bitrate": max(
+            10_000, int(base.bitrate * load)), "pace": True})) as bus:
+        t0 = time.monotonic()
+        end = t0 + seconds
+        while time.monotonic() < end:
+            ident = rng.choice(pool)
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+            bus.send(ident, data, False)
+            bits += frame_bits(ident, data, False)
+            frames += 1
+        took = time.monotonic() - t0
+    return {"frames": frames, "bits": bits, "seconds": took,
+            "load": bits / took / base.bitrate if took > 0 else 0.0}

@@ -514,3 +514,32 @@ def test_a_foreign_transmitter_on_the_drivers_can_ids_is_caught_and_neutral_foll
     assert max(sig["RPM"] for _, sig in esc) <= 1525.0 + 1.0  # never past its ceiling
     cmds = _can_after(run_dir, t_attack + 1.0, "ESC_Command")  # the driver's, after it
     assert cmds and cmds[-1][1]["RPM_Setpoint"] == 0.0  # it ended at rest
+
+
+def test_a_junk_flood_below_ninety_percent_bus_load_loses_no_genuine_command(tmp_path):
+    """50,000 random frames in 7.3 s (83 % bus load) used to cost the devices 45 % of all
+    frames, genuine commands included, and trip each watchdog 3 times. Now the devices drain
+    every pending frame each pass: under junk at up to 90 % of the bus (the rig's own traffic
+    on top) every command the driver sent is obeyed and no watchdog trips."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from hil.testing import can_flood
+
+    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
+    run_dir = tmp_path / "run"
+    _wait_sim_time(run_dir, 3.0)
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as ex:
+        flood = ex.submit(can_flood, dict(scn.rig.can), 0.85, 6.0, 7).result(timeout=120)
+    th.join(timeout=120)
+    res = out["res"]
+    s = res.summary
+    assert res.ok, s["nodes"]
+    assert 0.5 <= flood["load"] <= 0.9 and flood["frames"] > 20_000, flood
+    drv, dev = s["node_counters"]["driver"], s["node_counters"]["devices"]
+    sent = drv["frames.command"] + drv["frames.neutral"]  # 5 frames each: ESC + 4 fins
+    obeyed = sum(dev[f"rx.{d}.commands"] for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
+    assert obeyed == sent > 0, (obeyed, sent)
+    assert all(dev[f"watchdog.{d}.trips"] == 0 for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
+    assert dev["rx.unknown_id"] >= flood["frames"]  # the junk arrived too, all of it
+    assert drv["watchdog.trips"] == 0 and drv["bus.conflict_frames"] == 0

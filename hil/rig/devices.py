@@ -39,6 +39,7 @@ class DevicesNode(RigNode):
         self.last_hb_k = -1  # lockstep: the last step closed by the driver's heartbeat
         self.bank_t = 0.0  # lockstep: the time the devices have run to
         self.now = 0.0  # the devices' time at the last pass of the loop
+        self.drain_peak = 0  # wall clock: most frames taken from the bus in one pass
         # live fault modes: a set is queued and installed between two steps by the loop
         # (lockstep: before the first command frame of a step, or after its heartbeat)
         self.plock = threading.RLock()
@@ -146,6 +147,8 @@ class DevicesNode(RigNode):
             bank.on_frame(now, f.arbitration_id, f.data, f.is_extended_id)  # burst of junk
             n += 1  # must not push a genuine command out of the socket buffer
             f = self.bus.recv(0.0) if n < DRAIN_MAX else None
+        if n > self.drain_peak:
+            self.drain_peak = n
         bank.advance(now)
         self._send_status(now)
         self.now = now
@@ -154,6 +157,7 @@ class DevicesNode(RigNode):
         assert self.bus is not None
         self.node.counters.update(self.bank.counters)
         self.node.stats.update({f"bus.{k}": v for k, v in self.bus.stats().items()})
+        self.node.stats["drain_peak_frames"] = self.drain_peak  # most frames in one pass
 
     def diag_time(self) -> float:
         return self.now
