@@ -89,6 +89,7 @@ class Collector:
                       for m, f in SPOOL_FIELDS.items()}
         self.diag: dict[str, dict] = {}
         self.params: list[dict] = []  # parameter events, accepted and refused
+        self.faults: list[dict] = []  # faults the launcher injected (launcher/fault)
         self.rejected: dict[str, int] = {}  # "node: topic (reason)" -> messages it refused
         self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
         self.clock_stop = False
@@ -116,6 +117,8 @@ class Collector:
             self.diag[msg["node"]] = msg
         elif m == "param_event":
             self.params.append(msg)
+        elif m == "fault":
+            self.faults.append(msg)
         elif m == "rejected":
             what = f"{t.node}: {msg['topic']} ({msg['reason']})"
             self.rejected[what] = self.rejected.get(what, 0) + 1
@@ -211,6 +214,9 @@ def build_summary(scn: Any, col: Collector, dec: TopicDecoder, nodes: Mapping[st
                                                "version", "old", "new", "refused")}
                             for e in sorted(col.params, key=lambda e: (e["k"], e["node"],
                                                                        e["version"]))]
+    if col.faults:
+        out["faults"] = [{k: f[k] for k in ("t", "kind", "node", "detail", "t_unix")}
+                         for f in col.faults]
     sim_t = float(cols["t"][-1]) if len(ks) else 0.0
     out["timing"] = {"wall_time_s": wall, "real_time_factor": sim_t / wall if wall else None}
     return out

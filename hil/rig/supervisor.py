@@ -9,6 +9,7 @@ stops everyone on Ctrl-C/SIGTERM or at the scenario's end, and writes ``summary.
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import signal
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.results.rundir import final_diag_path, write_scenario, write_summary
+from hil.rig.faults import FaultInjector
 from hil.rig.node import SUPERVISOR_ENV
 from hil.rig.recorder import McapRecorder
 from hil.rig.summary import Collector, build_summary
@@ -107,6 +109,7 @@ class Supervisor:
         drv_cfg = driver_config(scn)[0]
         self.stop_ramp = drv_cfg.neutral_time  # s the driver's neutral ramp takes at most
         self.failure_grace = max(FAILURE_GRACE, drv_cfg.watchdog_timeout + self.stop_ramp + 0.5)
+        self.fault_errors: list[str] = []
 
     # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
     def on_sample(self, sample: Any) -> None:
@@ -176,6 +179,11 @@ class Supervisor:
             can_thread.start()
             ready = threading.Thread(target=self._announce_recorder, args=(node,),
                                      name="recorder-ready", daemon=True)
+            injector = None
+            if self.scn.faults:  # the scenario's [[fault]] campaign (hil/rig/faults.py)
+                injector = FaultInjector(self.scn.faults, node.session, rig, self._pid,
+                                         self._sim_time, threading.Event())
+                threading.Thread(target=injector.run, name="faults", daemon=True).start()
             try:
                 self._start_nodes(scen_file)
                 ready.start()
@@ -183,6 +191,9 @@ class Supervisor:
             finally:
                 interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
                 self.finished.set()
+                if injector is not None:  # a node it stopped is continued, to be stopped
+                    injector.finish()
+                    self.fault_errors = injector.errors
                 _stop_all(self.procs, self.stop_ramp + 1.0)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
@@ -210,8 +221,18 @@ class Supervisor:
         summary = build_summary(self.scn, self.col, self.dec, self.reports,
                                 time.monotonic() - self.t_launch, run_dir)
         summary["interrupted"] = interrupted
+        if self.scn.faults:
+            summary["fault_errors"] = self.fault_errors
         write_summary(run_dir, summary)
         return LaunchResult(run_dir, summary, self.reports)
+
+    def _pid(self, name: str) -> int | None:
+        p = self.procs.get(name)
+        return p.pid if p is not None and p.poll() is None else None
+
+    def _sim_time(self) -> float:
+        with self.lock:
+            return self.col.last_t if self.col.started else -math.inf
 
     def _announce_recorder(self, node: Participant) -> None:
         """Once this session is linked to all four nodes (peer links are direct: a node the

@@ -53,7 +53,10 @@ def _defaults() -> dict[str, Any]:
                 "plant_rate": d("run.plant_rate"),
                 # hil sim: "direct" (controller -> actuator dynamics) or "driver" (through the
                 # CAN driver's pure core and the emulated devices, rig.driver/jitter/devices)
-                "command_path": "direct"},
+                "command_path": "direct",
+                # hil test: run the file with "sim" (hil sim) or "launch" (the rig; faults
+                # need it)
+                "mode": "sim"},
         "vehicle": {"name": "remus100"},
         "reference": {"type": "figure8"},
         "controller": {
@@ -76,13 +79,17 @@ def _defaults() -> dict[str, Any]:
         "initial": {"offset": [0.0, 0.0, 0.0]},
         # scheduled changes: [[schedule]] t = 60.0, set = { "controller.gains.K_y" = 0.3 }
         "schedule": [],
+        # a fault campaign and what it expects (hil/scenario/faults.py): [[fault]], [expect]
+        "fault": [],
+        "expect": {},
         # the multi-process rig (hil launch / hil node); see hil/scenario/rig.py RigConfig
         "rig": rig,
     }
 
 
 DEFAULTS: dict[str, dict[str, Any]] = _defaults()
-_FREE = {("controller", "gains"), ("sensors",), ("reference",), ("rig", "zenoh"), ("rig", "can"),
+_FREE = {("controller", "gains"), ("sensors",), ("reference",), ("expect",), ("rig", "zenoh"),
+         ("rig", "can"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
 
 
@@ -109,6 +116,9 @@ class Scenario:
     schedule_sets: tuple[tuple[float, dict[str, Any]], ...] = ()
     rig: Any = None  # hil.scenario.rig.RigConfig
     command_path: str = "direct"  # hil sim: COMMAND_PATHS
+    mode: str = "sim"  # hil test: "sim" or "launch"
+    faults: tuple[Any, ...] = ()  # hil.scenario.faults.FaultSpec, sorted by t
+    expect: Any = None  # hil.scenario.faults.Expectations
 
     @property
     def substeps(self) -> int:
@@ -295,7 +305,18 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
         rig = RigConfig.from_dict(cfg["rig"])
     except (RigConfigError, TypeError) as e:
         raise ScenarioError(str(e)) from None
+    from hil.scenario.faults import FaultError, parse_expect, parse_faults
+
+    if run["mode"] not in ("sim", "launch"):
+        raise ScenarioError(f"run.mode must be sim or launch, got {run['mode']!r}")
+    try:
+        faults, expect = parse_faults(cfg["fault"]), parse_expect(cfg["expect"])
+    except FaultError as e:
+        raise ScenarioError(str(e)) from None
+    if faults and run["mode"] != "launch":
+        raise ScenarioError("[[fault]] needs the rig: set run.mode = \"launch\"")
     return Scenario(
+        mode=run["mode"], faults=faults, expect=expect,
         rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref,
         controller=cp,
         actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,

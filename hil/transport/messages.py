@@ -150,6 +150,13 @@ MESSAGES: dict[str, MessageType] = {m.name: m for m in (
         _f("k", "", "its step index if it decodes, else -1", "i"),
         _f("size", "bytes", "its payload's size", "i")),
         "A message a node refused on one of its inputs (a foreign or tampered publisher)."),
+    MessageType("fault", 1, (
+        _f("t", "s", "simulated time it was fired at", "F"),
+        _f("kind", "", "kill | stop | cont | garbage | foreign_frames", "s"),
+        _f("node", "", "the rig process it hit, or '' (a key, the bus)", "s"),
+        _f("detail", "", "what exactly (hil.scenario.faults.FaultSpec.describe)", "s"),
+        _f("t_unix", "s", "wall time it was fired at", "F")),
+        "A fault the launcher injected (a scenario's [[fault]])."),
 )}
 
 _TYPES = {"f": (float, int), "F": (float, int), "i": (int,), "b": (bool,), "s": (str,),

@@ -47,6 +47,7 @@ TOPICS: tuple[Topic, ...] = (
             "(event topic)") for n in NODES),
     *(Topic(n, "rejected", "rejected", 0.0, f"messages {n} refused on its inputs: not from "
             "the rig (event topic)") for n in NODES),
+    Topic("launcher", "fault", "fault", 0.0, "faults the launcher injected (event topic)"),
 )
 _BY = {(t.node, t.name): t for t in TOPICS}
 

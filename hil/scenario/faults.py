@@ -1,0 +1,175 @@
+"""A scenario's fault campaign and what it expects: ``[[fault]]`` and ``[expect]``.
+
+```toml
+[[fault]]
+t = 8.0                    # s of simulated time (the launcher fires it when the plant is there)
+kind = "kill"              # kill | stop | garbage | foreign_frames
+node = "controller"        # kill, stop: which rig process
+# stop: duration = 2.0 (SIGSTOP, then SIGCONT)
+# garbage: key = "controller/command", rate = 20 (Hz), duration = 1.0 — unsigned junk on it
+# foreign_frames: payload = "second_driver" | "lie" | "bad_crc" | "bad_counter",
+#                 rate = 50 (Hz), duration = 1.0 — another node on the CAN bus
+
+[expect]
+total_rms_max = 0.5        # m: summary table1_rms_m.total at most this
+max_error_max = 2.0        # m: summary max_error_m at most this
+failed_nodes = ["controller"]   # exactly these nodes named failed (default: none)
+bus_conflict = false       # whether the driver must (true) or must not (false) see one
+skip = []                  # shared invariants this scenario opts out of, by name
+```
+
+Only parsing and validation here (a bad table is an error at load time, before any process
+starts); the launcher fires the faults (hil/rig/faults.py) and ``hil test`` checks the
+expectations (hil/campaign/expect.py).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+__all__ = ["FAULT_KINDS", "PAYLOADS", "GARBAGE_KEYS", "FaultSpec", "Expectations",
+           "FaultError", "parse_faults", "parse_expect", "INVARIANTS"]
+
+FAULT_KINDS = ("kill", "stop", "garbage", "foreign_frames")
+NODES = ("plant", "controller", "driver", "devices")
+# the inputs a node subscribes to (a garbage fault feeds one of them)
+GARBAGE_KEYS = ("plant/nav", "controller/command", "driver/applied", "driver/feedback",
+                "plant/clock")
+# what a foreign CAN node sends: a second driver's ESC commands, well-formed ESC statuses that
+# lie, ESC statuses with a bad CRC-8, ESC statuses repeating one counter
+PAYLOADS = ("second_driver", "lie", "bad_crc", "bad_counter")
+# the checks every run of `hil test` / `hil chaos` passes unless its scenario skips them
+INVARIANTS = ("frames_within_limits", "recording_readable", "failures_named",
+              "neutral_after_loss", "esc_within_hardware", "nothing_foreign_obeyed")
+_KEYS = {"kill": {"node"}, "stop": {"node", "duration"},
+         "garbage": {"key", "rate", "duration"},
+         "foreign_frames": {"payload", "rate", "duration"}}
+_REQUIRED = {"kill": {"node"}, "stop": {"node", "duration"}, "garbage": {"key", "duration"},
+             "foreign_frames": {"payload", "duration"}}
+MAX_DURATION = 60.0  # s a fault may last (bounded load)
+MAX_RATE = 1000.0  # Hz of a garbage or foreign-frame fault
+
+
+class FaultError(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    t: float
+    kind: str
+    node: str = ""
+    duration: float = 0.0
+    key: str = ""
+    rate: float = 0.0
+    payload: str = ""
+
+    def describe(self) -> str:
+        what = {"kill": f"SIGKILL {self.node}", "stop": f"SIGSTOP {self.node} {self.duration:g} s",
+                "garbage": f"junk on {self.key} at {self.rate:g} Hz for {self.duration:g} s",
+                "foreign_frames": f"{self.payload} CAN frames at {self.rate:g} Hz for "
+                                  f"{self.duration:g} s"}
+        return what[self.kind]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v not in ("", 0.0) or k == "t"}
+
+
+def _number(d: Mapping[str, Any], key: str, where: str, lo: float, hi: float) -> float:
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
+            or not lo <= v <= hi:
+        raise FaultError(f"{where}.{key} must be a number in [{lo:g}, {hi:g}], got {v!r}")
+    return float(v)
+
+
+def parse_faults(raw: Any) -> tuple[FaultSpec, ...]:
+    """The ``[[fault]]`` list, validated, sorted by time."""
+    if not isinstance(raw, list):
+        raise FaultError("fault must be a list of tables ([[fault]])")
+    out = []
+    for i, f in enumerate(raw):
+        where = f"fault[{i}]"
+        if not isinstance(f, dict):
+            raise FaultError(f"{where} must be a table")
+        kind = f.get("kind")
+        if kind not in FAULT_KINDS:
+            raise FaultError(f"{where}.kind must be one of {', '.join(FAULT_KINDS)}, got "
+                             f"{kind!r}")
+        given = set(f) - {"t", "kind"}
+        if "t" not in f:
+            raise FaultError(f"{where}: t = <s of simulated time> is missing")
+        bad = sorted(given - _KEYS[kind])
+        if bad:
+            raise FaultError(f"{where} ({kind}): unknown key(s) {', '.join(bad)} (known: "
+                             f"{', '.join(sorted(_KEYS[kind]))})")
+        missing = sorted(_REQUIRED[kind] - given)
+        if missing:
+            raise FaultError(f"{where} ({kind}): {', '.join(missing)} missing")
+        kw: dict[str, Any] = {"t": _number(f, "t", where, 0.0, 1e6), "kind": kind}
+        if "node" in f:
+            if f["node"] not in NODES:
+                raise FaultError(f"{where}.node must be one of {', '.join(NODES)}, got "
+                                 f"{f['node']!r}")
+            kw["node"] = f["node"]
+        if "duration" in f:
+            kw["duration"] = _number(f, "duration", where, 1e-3, MAX_DURATION)
+        if "rate" in f:
+            kw["rate"] = _number(f, "rate", where, 0.1, MAX_RATE)
+        elif kind in ("garbage", "foreign_frames"):
+            kw["rate"] = 20.0 if kind == "garbage" else 50.0
+        if "key" in f:
+            if f["key"] not in GARBAGE_KEYS:
+                raise FaultError(f"{where}.key must be one of {', '.join(GARBAGE_KEYS)}, got "
+                                 f"{f['key']!r}")
+            kw["key"] = f["key"]
+        if "payload" in f:
+            if f["payload"] not in PAYLOADS:
+                raise FaultError(f"{where}.payload must be one of {', '.join(PAYLOADS)}, got "
+                                 f"{f['payload']!r}")
+            kw["payload"] = f["payload"]
+        out.append(FaultSpec(**kw))
+    return tuple(sorted(out, key=lambda s: s.t))
+
+
+@dataclass(frozen=True)
+class Expectations:
+    total_rms_max: float | None = None
+    max_error_max: float | None = None
+    failed_nodes: tuple[str, ...] = ()
+    bus_conflict: bool = False
+    skip: tuple[str, ...] = ()
+
+
+def parse_expect(raw: Any) -> Expectations:
+    if not isinstance(raw, dict):
+        raise FaultError("expect must be a table ([expect])")
+    known = {"total_rms_max", "max_error_max", "failed_nodes", "bus_conflict", "skip"}
+    bad = sorted(set(raw) - known)
+    if bad:
+        raise FaultError(f"expect: unknown key(s) {', '.join(bad)} (known: "
+                         f"{', '.join(sorted(known))})")
+    kw: dict[str, Any] = {}
+    for k in ("total_rms_max", "max_error_max"):
+        if k in raw:
+            kw[k] = _number(raw, k, "expect", 0.0, 1e6)
+    if "failed_nodes" in raw:
+        v = raw["failed_nodes"]
+        if not isinstance(v, list) or any(n not in NODES for n in v):
+            raise FaultError(f"expect.failed_nodes must be a list of {', '.join(NODES)}, got "
+                             f"{v!r}")
+        kw["failed_nodes"] = tuple(sorted(v))
+    if "bus_conflict" in raw:
+        if not isinstance(raw["bus_conflict"], bool):
+            raise FaultError(f"expect.bus_conflict must be true or false, got "
+                             f"{raw['bus_conflict']!r}")
+        kw["bus_conflict"] = raw["bus_conflict"]
+    if "skip" in raw:
+        v = raw["skip"]
+        if not isinstance(v, list) or any(n not in INVARIANTS for n in v):
+            raise FaultError(f"expect.skip must list invariants of {', '.join(INVARIANTS)}, "
+                             f"got {v!r}")
+        kw["skip"] = tuple(v)
+    return Expectations(**kw)
