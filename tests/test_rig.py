@@ -139,7 +139,12 @@ def test_wall_rig_sigkill_driver_devices_fall_back_to_their_watchdog(tmp_path):
     status = _can_after(run_dir, t_kill, "ESC_Status")
     wd = [d for d, s in status if s["Fault_Watchdog"] == 1]
     assert wd and wd[0] <= 0.5 + 0.3  # the ESC's own 0.5 s watchdog
-    late = [s["RPM"] for d, s in status if d > 0.5 + 2.0]
+    from hil.scenario.actuation import device_config
+
+    dev = device_config(load_scenario("figure8"))  # its own ramp, then its lag
+    spin = dev.actuators.thruster_rate and dev.esc_n_max / dev.actuators.thruster_rate \
+        + 4 * dev.actuators.thruster_tau
+    late = [s["RPM"] for d, s in status if d > dev.watchdog_timeout + spin]
     assert late and max(late) < 20.0  # spun down to rest on its own
 
 
@@ -543,3 +548,39 @@ def test_a_junk_flood_below_ninety_percent_bus_load_loses_no_genuine_command(tmp
     assert all(dev[f"watchdog.{d}.trips"] == 0 for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
     assert dev["rx.unknown_id"] >= flood["frames"]  # the junk arrived too, all of it
     assert drv["watchdog.trips"] == 0 and drv["bus.conflict_frames"] == 0
+
+
+def test_a_controller_killed_under_on_failure_is_restarted_and_the_lap_completes(tmp_path):
+    """[rig.restart] controller = "on-failure": SIGKILL of the controller mid-lap (a
+    [[fault]]), the launcher starts it again within 2 s, the new controller starts its TDE
+    memory from the actuators as they are, tracking comes back (total error under 0.5 m
+    within 20 s of its first step) and the lap completes; the summary lists the restart."""
+    import numpy as np
+
+    from hil.results.rundir import read_timeseries
+
+    scn = _scn(tmp_path, rig={"clock": "wall", "restart": {"controller": "on-failure"}},
+               run={"mode": "launch", "duration": 60.0},
+               fault=[{"t": 15.0, "kind": "kill", "node": "controller"}])
+    res = launch(scn, tmp_path / "run", progress=False)
+    s = res.summary
+    assert res.ok and s["failed_nodes"] == [], s["nodes"]
+    (r,) = s["restarts"]
+    (kill,) = s["faults"]
+    assert r["node"] == "controller" and r["n"] == 1 and r["why"] in (
+        "liveliness lost", "killed by signal 9")
+    assert r["t_restart_unix"] - kill["t_unix"] <= 2.0  # started again within 2 s
+    assert s["nodes"]["controller"]["restarts"] == 1 and r["pid"] != r["old_pid"]
+    ctl = s["node_counters"]["controller"]
+    assert ctl["joined_mid_run"] == 1
+    t_join = s["node_stats"]["controller"]["joined_at_k"] * scn.controller.period
+    assert 15.0 < t_join < 18.0
+    assert s["steps"]["truth"] == round(scn.duration / scn.controller.period) + 1  # the run
+    print(f"restart: kill -> new process {r['t_restart_unix'] - kill['t_unix']:.2f} s, "
+          f"first step at t = {t_join:.1f} s (killed at 15.0)")
+    ts = read_timeseries(tmp_path / "run")
+    after = ts["t"] >= t_join + 20.0
+    err = np.sqrt(ts["ex"] ** 2 + ts["ey"] ** 2 + ts["ez"] ** 2)
+    print(f"error: max {np.nanmax(err[(ts['t'] > 15.0)]):.2f} m after the kill, "
+          f"{np.nanmax(err[after]):.3f} m from 20 s after the restart")
+    assert np.nanmax(err[after]) < 0.5, np.nanmax(err[after])

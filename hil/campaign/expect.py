@@ -10,7 +10,8 @@ Invariants (every run, unless ``[expect] skip`` names one; hil.scenario.faults.I
 - ``recording_readable``: ``run.mcap`` opens with the indexed reader and holds every step
   the summary counts;
 - ``failures_named``: the nodes named failed are exactly ``[expect] failed_nodes``, and a node
-  hit by a kill or stop fault is named at or after the fault;
+  hit by a kill or stop fault is named at or after the fault (or restarted after it, under
+  ``[rig.restart]``);
 - ``neutral_after_loss``: after a kill or stop of the controller or the plant, the driver's
   commands are neutral (0 rev/min, fins 0) within its watchdog plus its neutral ramp (+1 s);
   after one of the driver, every device reports its watchdog (it went to its safe output:
@@ -142,10 +143,15 @@ def _failures_named(exp: Any, summary: dict[str, Any], faults: list[dict]) -> Ch
         problems.append(f"named {list(named) or 'none'}, expected "
                         f"{list(exp.failed_nodes) or 'none'}")
     nodes = summary.get("nodes", {})
+    restarted = {(r["node"]) for r in summary.get("restarts", [])}
     for f in faults:
         if f["kind"] in ("kill", "stop") and f["node"]:
             r = nodes.get(f["node"], {})
             t = r.get("t_failed_unix")
+            if f["node"] in restarted and any(
+                    x["node"] == f["node"] and x["t_restart_unix"] >= f["t_unix"]
+                    for x in summary["restarts"]):
+                continue  # [rig.restart]: its failure became a restart
             if not r.get("failed") or t is None or t < f["t_unix"] - 0.5:
                 problems.append(f"{f['node']} ({f['kind']} at {f['t']:.1f} s) not named after it")
     return Check("failures_named", not problems,
@@ -162,8 +168,12 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict]) -> Chec
     if not losses:
         return Check("neutral_after_loss", True, "no node was lost")
     first = min(losses, key=lambda f: f["t_unix"])
+    back = [r["t_restart_unix"] for r in summary_restarts(d)
+            if r["node"] == first["node"] and r["t_restart_unix"] >= first["t_unix"]]
     if first["node"] in ("controller", "plant"):
         bound = drv.watchdog_timeout + drv.neutral_time + SLACK_S
+        if back and back[0] - first["t_unix"] < bound:
+            return _ramping_down(d, drv, first, back[0])
         fins = [None] * 4
         for f, name, sig in _dbc(x for x in read_capture(d / "can.log") if not x.is_rx):
             if f.t < first["t_unix"]:
@@ -193,6 +203,39 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict]) -> Chec
                          f"(bound {bound:.2f} s)" if len(safe) == 5 else
                          f"devices on their safe output: {sorted(safe) or 'none'} of 5"))
     return Check("neutral_after_loss", True, f"{first['node']} lost: no bound stated for it")
+
+
+def summary_restarts(d: Path) -> list[dict[str, Any]]:
+    import json
+
+    try:
+        return list(json.loads((d / "summary.json").read_text()).get("restarts", []))
+    except (OSError, ValueError):
+        return []
+
+
+def _ramping_down(d: Path, drv: Any, lost: dict[str, Any], t_back: float) -> Check:
+    """A node restarted before neutral could be reached: between the driver's watchdog and
+    the restart, its ESC commands must only go down (the ramp to neutral under way)."""
+    from hil.rig.recorder import read_mcap
+    from hil.transport.can.capture import read_capture
+
+    t0 = lost["t_unix"] + drv.watchdog_timeout + drv.neutral_period + 0.1
+    # until the driver took the new process's first command (its driver/applied answer)
+    t_end = min((t_ns / 1e9 for topic, t_ns, m in read_mcap(d / "run.mcap")
+                 if topic.endswith("driver/applied") and t_ns / 1e9 > t_back
+                 and m.get("accepted")), default=t_back) - 0.05
+    rpm = [sig["RPM_Setpoint"] for f, name, sig in _dbc(
+        x for x in read_capture(d / "can.log") if not x.is_rx)
+        if name == "ESC_Command" and t0 <= f.t < t_end]
+    up = [b for a, b in zip(rpm, rpm[1:]) if abs(b) > abs(a) + 0.1]
+    return Check("neutral_after_loss", bool(rpm) and not up,
+                 f"{lost['node']} lost at {lost['t']:.1f} s and restarted "
+                 f"{t_back - lost['t_unix']:.2f} s later: {len(rpm)} ESC commands between "
+                 f"the watchdog and its first command, " + (
+                     f"{len(up)} of them up (the ramp to neutral was not under way)" if up else
+                     f"every one toward 0 ({rpm[0]:g} -> {rpm[-1]:g} rpm)" if rpm else
+                     "none"))
 
 
 def _esc_within_hardware(d: Path, dev: Any) -> Check:

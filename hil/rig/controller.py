@@ -49,6 +49,7 @@ class ControllerNode(RigNode):
         self.applied: Command | None = None  # what the driver put on the bus for applied_k
         self.applied_k = -1
         self.last_k = -1  # the last step taken
+        self.feedback: dict[str, Any] | None = None  # the driver's latest measured actuators
         self.steps = 0
         # wall clock: nav published -> its command published
         self.reaction = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
@@ -73,6 +74,13 @@ class ControllerNode(RigNode):
     def activate(self) -> None:
         self.node.subscribe("plant", "nav", self.on_nav)
         self.node.subscribe("driver", "applied", self.on_applied)
+        self.node.subscribe("driver", "feedback", self.on_feedback)
+
+    def on_feedback(self, msg: dict[str, Any]) -> None:
+        """The actuators' measured state: where a controller that joins a run (a restart)
+        starts its memory from."""
+        with self.lock:
+            self.feedback = msg
 
     def on_nav(self, nav: dict[str, Any]) -> None:
         with self.lock:
@@ -113,6 +121,8 @@ class ControllerNode(RigNode):
             return
         self.nav = None
         k = nav["k"]
+        if self.last_k < 0 and k > 0:  # joined a run under way (restarted): the TDE memory
+            self._join(k)  # starts from the actuators as they are, not from the scenario's t=0
         self.apply_scheduled(nav["t"])
         meas = Measurement(*(nav[f] for f in _MEAS))
         applied = self.applied if self.applied_k == self.last_k >= 0 else None
@@ -124,6 +134,14 @@ class ControllerNode(RigNode):
                           **{f: getattr(diag, f) for f in _DIAG})
         if not self.lockstep:
             self.reaction.add(time.monotonic() - nav["t_pub"])
+
+    def _join(self, k: int) -> None:
+        fb = self.feedback or {}
+        act = [fb.get(f) for f in ("n", "delta_s", "delta_r")]
+        act = [v if isinstance(v, float) and math.isfinite(v) else 0.0 for v in act]
+        self.mem = initial_memory(self.cp, n0=act[0], delta_s0=act[1], delta_r0=act[2])
+        self.node.count("joined_mid_run")
+        self.node.stats["joined_at_k"] = k
 
     def spin_once(self) -> bool:
         with self.lock:

@@ -180,7 +180,8 @@ def build_summary(scn: Any, col: Collector, dec: TopicDecoder, nodes: Mapping[st
                         "applied": int(len(applied)), "missing_command": missing}
         write_timeseries(run_dir, cols)
     out["nodes"] = {n: {"pid": r.pid, "returncode": r.returncode, "failed": r.failed,
-                        "t_failed_s": r.t_failed, "t_failed_unix": r.t_failed_unix}
+                        "t_failed_s": r.t_failed, "t_failed_unix": r.t_failed_unix,
+                        "restarts": getattr(r, "restarts", 0)}
                     for n, r in nodes.items()}
     out["failed_nodes"] = [n for n, r in nodes.items() if r.failed]
     out["drops"] = {"launcher_decode_errors": dict(dec.errors)}

@@ -59,6 +59,8 @@ class NodeReport:
     failed: str = ""  # "", "exited 1", "killed by signal 9", "liveliness lost", "hung"
     t_failed: float | None = None  # s since launch
     t_failed_unix: float | None = None  # time.time() when the failure was noticed
+    restarts: int = 0  # times the launcher started it again ([rig.restart])
+    restart_at: float | None = None  # monotonic time of the pending restart
 
 
 @dataclass
@@ -76,6 +78,7 @@ class LaunchResult:
 HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
 FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
 STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
+RESTART_STARTUP = 5.0  # s a restarted node has to speak before its silence is a hang
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
@@ -110,6 +113,9 @@ class Supervisor:
         self.stop_ramp = drv_cfg.neutral_time  # s the driver's neutral ramp takes at most
         self.failure_grace = max(FAILURE_GRACE, drv_cfg.watchdog_timeout + self.stop_ramp + 0.5)
         self.fault_errors: list[str] = []
+        self.restarts: list[dict[str, Any]] = []  # every restart: node, when, why
+        self.hang_grace: dict[str, float] = {}  # node -> monotonic time its hang rule resumes
+        self.env: dict[str, str] = {}
 
     # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
     def on_sample(self, sample: Any) -> None:
@@ -221,6 +227,8 @@ class Supervisor:
         summary = build_summary(self.scn, self.col, self.dec, self.reports,
                                 time.monotonic() - self.t_launch, run_dir)
         summary["interrupted"] = interrupted
+        if self.restarts:
+            summary["restarts"] = self.restarts
         if self.scn.faults:
             summary["fault_errors"] = self.fault_errors
         write_summary(run_dir, summary)
@@ -256,19 +264,25 @@ class Supervisor:
         # the nodes stop by themselves when this process is gone (hil.rig.node.RigNode)
         # and accept on their inputs only what the rig's own nodes sent: a key for this run,
         # in their environment only (hil.transport.auth)
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid()),
-                                                        AUTH_ENV: new_key()})
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid()),
+                                                             AUTH_ENV: new_key()})
+        self.scen_file = scen_file
         for name in NODE_ORDER:
-            log = open(self.run_dir / f"{name}.log", "wb")
-            self.procs[name] = subprocess.Popen(
-                [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
-                 "--run-dir", str(self.run_dir)] + (["--wait-recorder"] if name == "plant"
-                                                    else []),
-                stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-            log.close()
-            self.reports[name].pid = self.procs[name].pid
-        (self.run_dir / "pids.json").write_text(json.dumps(
-            {n: p.pid for n, p in self.procs.items()}))
+            self._start_node(name, scen_file)
+
+    def _start_node(self, name: str, scen_file: Path, append_log: bool = False) -> None:
+        log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
+        self.procs[name] = subprocess.Popen(
+            [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
+             "--run-dir", str(self.run_dir)] + (["--wait-recorder"] if name == "plant"
+                                                else []),
+            stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+        log.close()
+        self.reports[name].pid = self.procs[name].pid
+        if len(self.procs) == len(NODE_ORDER):  # all four (at the start, and on a restart)
+            tmp = self.run_dir / "pids.json.tmp"
+            tmp.write_text(json.dumps({n: p.pid for n, p in self.procs.items()}))
+            os.replace(tmp, self.run_dir / "pids.json")  # readers never see half of it
 
     def _supervise(self, stop: threading.Event) -> None:
         """Until the end of the scenario, a signal, a start-up timeout or ``failure_grace`` after
@@ -287,6 +301,7 @@ class Supervisor:
                 done = col.clock_stop
             if started and not done:
                 self._check_hangs(now, seen)
+                self._restart_failed(now)
             if reports["plant"].returncode == 0 or done:
                 if reports["plant"].returncode is None:
                     try:
@@ -300,7 +315,7 @@ class Supervisor:
                     if not r.failed and not self.lively.get(r.name):
                         self._fail(r, "did not start")
                 return
-            if any(r.failed for r in reports.values()):
+            if any(r.failed and not self._restartable(r) for r in reports.values()):
                 if t_first_failure is None:
                     t_first_failure = now
                 elif now - t_first_failure > self.failure_grace:
@@ -309,6 +324,35 @@ class Supervisor:
                 last_line = now
                 _progress(col, self.lock, now - self.t_launch, reports)
             stop.wait(0.05)
+
+    def _restartable(self, r: NodeReport) -> bool:
+        pol = self.rig.restart_of(r.name)
+        return pol.policy == "on-failure" and r.restarts < pol.limit
+
+    def _restart_failed(self, now: float) -> None:
+        """[rig.restart]: a failed node with restarts left is ended (a hung one still runs)
+        and started again after its back-off; its failure becomes a restart in the summary."""
+        for r in self.reports.values():
+            if not r.failed or not self._restartable(r):
+                continue
+            p = self.procs[r.name]
+            if r.restart_at is None:
+                pol = self.rig.restart_of(r.name)
+                r.restart_at = now + pol.backoff * 2 ** r.restarts
+                if p.poll() is None:  # hung: it goes before its successor comes
+                    p.send_signal(signal.SIGCONT)
+                    p.kill()
+            if now < r.restart_at or p.poll() is None:
+                continue
+            self.restarts.append({"node": r.name, "n": r.restarts + 1, "why": r.failed,
+                                  "t_failed_s": r.t_failed, "t_restart_s": now - self.t_launch,
+                                  "t_restart_unix": time.time(), "old_pid": r.pid})
+            r.restarts += 1
+            r.failed, r.t_failed, r.t_failed_unix, r.returncode, r.restart_at = \
+                "", None, None, None, None
+            self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far is not
+            self._start_node(r.name, self.scen_file, append_log=True)
+            self.restarts[-1]["pid"] = r.pid
 
     def _poll_exits(self) -> None:
         for name, p in self.procs.items():
@@ -328,7 +372,8 @@ class Supervisor:
             last = seen.get(out_t)
             fed = in_t is None or (in_t in seen and now - seen[in_t] < self._limit(in_t))
             if last is not None and now - last > self._limit(out_t) and fed \
-                    and not r.failed and self.procs[name].poll() is None:
+                    and not r.failed and self.procs[name].poll() is None \
+                    and now >= self.hang_grace.get(name, 0.0):  # a restarted node: a hang
                 self._fail(r, "hung")
 
 

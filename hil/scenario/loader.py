@@ -89,7 +89,7 @@ def _defaults() -> dict[str, Any]:
 
 DEFAULTS: dict[str, dict[str, Any]] = _defaults()
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("expect",), ("rig", "zenoh"),
-         ("rig", "can"),
+         ("rig", "can"), ("rig", "restart"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
 
 

@@ -14,6 +14,39 @@ class RigConfigError(ValueError):
 
 
 @dataclass(frozen=True)
+class RestartPolicy:
+    """``[rig.restart] NODE = "on-failure"`` (or a table ``{policy = "on-failure", limit = 3,
+    backoff = 0.5}``): the launcher starts the node again when it dies or hangs, at most
+    ``limit`` times, ``backoff`` s after each failure (doubled each time)."""
+
+    policy: str = "no"  # no | on-failure
+    limit: int = 3
+    backoff: float = 0.5
+
+
+def restart_policy(node: str, value: Any) -> RestartPolicy:
+    where = f"rig.restart.{node}"
+    if node not in NODES:
+        raise RigConfigError(f"{where}: not a rig node (one of {', '.join(NODES)})")
+    d = {"policy": value} if isinstance(value, str) else value
+    if not isinstance(d, Mapping) or set(d) - {"policy", "limit", "backoff"}:
+        raise RigConfigError(f"{where} must be \"no\", \"on-failure\" or a table of policy, "
+                             f"limit, backoff; got {value!r}")
+    if node == "plant":
+        raise RigConfigError(f"{where}: the plant is the simulation; starting it again would "
+                             f"start the run over (restart the controller, driver or devices)")
+    pol = RestartPolicy(**dict(d))
+    if pol.policy not in ("no", "on-failure"):
+        raise RigConfigError(f"{where}.policy must be no or on-failure, got {pol.policy!r}")
+    if isinstance(pol.limit, bool) or not isinstance(pol.limit, int) or not 1 <= pol.limit <= 100:
+        raise RigConfigError(f"{where}.limit must be an integer in 1..100, got {pol.limit!r}")
+    if isinstance(pol.backoff, bool) or not isinstance(pol.backoff, (int, float)) \
+            or not 0.0 <= pol.backoff <= 60.0:
+        raise RigConfigError(f"{where}.backoff must be in [0, 60] s, got {pol.backoff!r}")
+    return pol
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """The ``[rig]`` section of a scenario: who talks to whom, and how."""
 
@@ -30,6 +63,7 @@ class RigConfig:
     devices: Mapping[str, Any] = field(default_factory=dict)  # drivers.devices.DeviceConfig
     capture: bool = True  # write the CAN frames of the run to can.log
     secure: str = ""  # a secure-profile directory (hil secure init): auth + param ACL
+    restart: Mapping[str, Any] = field(default_factory=dict)  # NODE = RestartPolicy
 
     def __post_init__(self) -> None:
         if not self.vehicle or "/" in self.vehicle or "*" in self.vehicle:
@@ -38,14 +72,20 @@ class RigConfig:
             raise RigConfigError(f"rig.clock must be lockstep or wall, got {self.clock!r}")
         if not (isinstance(self.time_scale, (int, float)) and self.time_scale > 0):
             raise RigConfigError(f"rig.time_scale must be > 0, got {self.time_scale!r}")
-        for k in ("zenoh", "can", "driver", "jitter", "devices"):
+        for k in ("zenoh", "can", "driver", "jitter", "devices", "restart"):
             if not isinstance(getattr(self, k), Mapping):
                 raise RigConfigError(f"rig.{k} must be a table (e.g. rig.{k}.KEY=VALUE), got "
                                      f"{getattr(self, k)!r}")
+        for node, v in self.restart.items():
+            restart_policy(node, v)  # raises for a bad one
         if not isinstance(self.secure, str):
             raise RigConfigError(f"rig.secure must be a directory path, got {self.secure!r}")
         if not (isinstance(self.zenoh_port, int) and 1024 <= self.zenoh_port <= 65535 - 8):
             raise RigConfigError(f"rig.zenoh_port must be a port number, got {self.zenoh_port!r}")
+
+    def restart_of(self, node: str) -> RestartPolicy:
+        v = self.restart.get(node)
+        return RestartPolicy() if v is None else restart_policy(node, v)
 
     def endpoints(self) -> dict[str, str]:
         # the secure profile runs every link over mutual TLS (hil/transport/secure.py)

@@ -21,7 +21,8 @@ from hil.options import OptionError, parse_assignments
 __all__ = ["ZenohConfigError", "make_config", "open_session", "node_endpoints", "LEASE_MS"]
 
 LEASE_MS = 1000
-CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 1000, "period_increase_factor": 2}
+# a node that comes back (a restart) is linked again within a quarter second
+CONNECT_RETRY = {"period_init_ms": 50, "period_max_ms": 250, "period_increase_factor": 2}
 
 
 class ZenohConfigError(ValueError):
