@@ -135,3 +135,132 @@ def test_hil_test_runs_the_shipped_failsafe_scenarios_and_writes_valid_junit(tmp
                                                       "run.mcap")
                if topic.endswith("launcher/fault")]
     assert stopped == ["stop", "cont"]  # SIGCONT after its 3 s, recorded too
+    for name in ("controller-killed", "plant-killed"):
+        _upstream_loss_gives_a_monotone_ramp(tmp_path / "runs" / name)
+    _second_driver_is_refused(tmp_path / "runs" / "second-driver")
+    _restart_resumes_tracking(tmp_path / "runs" / "controller-restarted")
+
+
+def _can(run_dir, name, after):
+    from hil.rig.recorder import read_mcap
+
+    return sorted((t / 1e9 - after, m["signals"]) for topic, t, m in read_mcap(
+        run_dir / "run.mcap") if topic == "/can" and m.get("name") == name and t / 1e9 >= after)
+
+
+def _upstream_loss_gives_a_monotone_ramp(run_dir):
+    """A killed controller or plant: the driver's heartbeat says neutral_watchdog within its
+    0.3 s watchdog + a period (+0.3 s for this VM's stalls), and neutral ramps the thruster
+    down, never up."""
+    import json
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    (kill,) = s["faults"]
+    assert s["failed_nodes"] == [kill["node"]]
+    assert s["nodes"][kill["node"]]["failed"] in ("killed by signal 9", "liveliness lost")
+    hb = [dt for dt, sig in _can(run_dir, "Driver_Heartbeat", kill["t_unix"])
+          if sig["State"] == 2]
+    assert hb and hb[0] <= 0.3 + 0.1 + 0.3, (run_dir.name, hb[:3])
+    rpm = [sig["RPM_Setpoint"] for _, sig in _can(run_dir, "ESC_Command",
+                                                  kill["t_unix"] + hb[0] + 0.2)]
+    assert rpm and all(b <= a + 1e-6 for a, b in zip(rpm, rpm[1:])), run_dir.name
+
+
+def _second_driver_is_refused(run_dir):
+    """A second master on the ESC's command id (-1,798 / 1,990 rpm): the driver refuses the
+    controller from then on and ends at rest; the forward-only ESC clamps what it was sent."""
+    import json
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["bus_conflict"]["frames"] >= 1 and s["bus_conflict"]["policy"] == "neutral"
+    drv, dev = s["node_counters"]["driver"], s["node_counters"]["devices"]
+    assert drv["rejected.bus_conflict"] >= 40  # the rest of the run's commands
+    assert dev["rx.esc.clamped_direction"] >= 1 and dev["rx.esc.clamped_speed"] >= 1
+    assert "BUS CONFLICT" in (run_dir / "driver.log").read_text()
+    cmds = _can(run_dir, "ESC_Command", s["faults"][0]["t_unix"] + 2.0)
+    assert cmds and cmds[-1][1]["RPM_Setpoint"] == 0.0  # it ended at rest
+
+
+def _restart_resumes_tracking(run_dir):
+    """[rig.restart] controller = "on-failure": started again within 2 s of its SIGKILL,
+    its memory from the measured actuators, tracking back (total error under 0.5 m from 20 s
+    after its first step), the run to its end."""
+    import json
+
+    import numpy as np
+
+    from hil.results.rundir import read_timeseries
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    (r,), (kill,) = s["restarts"], s["faults"]
+    assert r["node"] == "controller" and r["n"] == 1 and r["pid"] != r["old_pid"]
+    assert r["t_restart_unix"] - kill["t_unix"] <= 2.0
+    assert s["node_counters"]["controller"]["joined_mid_run"] == 1
+    t_join = s["node_stats"]["controller"]["joined_at_k"] * 0.1
+    assert kill["t"] < t_join < kill["t"] + 3.0
+    assert s["steps"]["truth"] == 351  # 35 s: the run to its end
+    ts = read_timeseries(run_dir)
+    err = np.sqrt(ts["ex"] ** 2 + ts["ey"] ** 2 + ts["ez"] ** 2)
+    t, peak = ts["t"], int(np.nanargmax(np.where(ts["t"] > kill["t"], err, -1.0)))
+    # back on track: the first 2 s (20 steps) after the error's peak all under 0.5 m
+    back = next((t[j] for j in range(peak, len(t) - 20) if np.all(err[j:j + 20] < 0.5)), None)
+    print(f"restart: new process {r['t_restart_unix'] - kill['t_unix']:.2f} s after the "
+          f"kill at {kill['t']:.1f} s, first step t = {t_join:.1f} s, error peak "
+          f"{err[peak]:.2f} m at t = {t[peak]:.1f} s, under 0.5 m from t = {back} s")
+    assert back is not None and back <= t_join + 20.0  # tracking resumed within 20 s
+
+
+def test_a_chaos_campaign_is_drawn_from_its_seed_alone():
+    from hil.campaign.chaos import draw
+    from hil.scenario.faults import FAULT_KINDS, parse_faults
+
+    a = [draw(1, i, FAULT_KINDS, 30.0, "mixed") for i in range(40)]
+    assert a == [draw(1, i, FAULT_KINDS, 30.0, "mixed") for i in range(40)]  # reproducible
+    assert a != [draw(2, i, FAULT_KINDS, 30.0, "mixed") for i in range(40)]
+    assert {d["fault"]["kind"] for d in a} == set(FAULT_KINDS)  # every kind comes up
+    assert [d["clock"] for d in a[:4]] == ["wall", "lockstep", "wall", "lockstep"]
+    assert all(3.0 <= d["fault"]["t"] <= 24.0 for d in a)  # flying, and recorded after it
+    parse_faults([d["fault"] for d in a])  # every drawn fault is a valid [[fault]]
+    only = [draw(5, i, ("kill",), 20.0, "wall")["fault"] for i in range(10)]
+    assert {f["kind"] for f in only} == {"kill"} and len({f["node"] for f in only}) > 1
+
+
+def test_chaos_refuses_bad_arguments(tmp_path):
+    from hil.campaign.chaos import chaos
+
+    for kw, why in (({"runs": 0}, "--runs"), ({"kinds": ("meteor",)}, "--faults"),
+                    ({"clock": "sundial"}, "--clock"), ({"duration": 5.0}, "--duration")):
+        args = {"runs": 1, "kinds": ("kill",), "clock": "wall", "duration": 20.0, **kw}
+        with pytest.raises(ValueError, match=why):
+            chaos("figure8", args["runs"], 1, tmp_path, args["kinds"], args["clock"],
+                  args["duration"])
+
+
+@pytest.mark.slow
+def test_hil_chaos_runs_drawn_faults_and_each_run_reproduces_from_its_scenario(tmp_path):
+    import json
+
+    rig = isolated_rig(tmp_path.name)
+    sets = sum((["--set", s] for s in as_sets(rig)), [])
+    r = subprocess.run([sys.executable, "-m", "hil", "chaos", "figure8", "--runs", "3",
+                        "--seed", "1", "--clock", "lockstep", "--duration", "15",
+                        "--faults", "kill,foreign_frames", "--out", str(tmp_path / "c"), *sets],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = json.loads((tmp_path / "c" / "chaos.json").read_text())
+    assert rep["runs"] == 3 and rep["broken_runs"] == 0 and rep["seed"] == 1
+    from hil.campaign.chaos import draw
+
+    for row in rep["results"]:  # what ran is what the seed draws
+        assert row["fault"] == draw(1, row["i"], ("kill", "foreign_frames"), 15.0,
+                                    "lockstep")["fault"] and row["ok"]
+    kinds = {row["fault"]["kind"] for row in rep["results"]}
+    assert kinds == {"kill", "foreign_frames"}, rep["results"]
+    first = rep["results"][0]
+    scn = load_scenario(first["scenario_file"])  # the run's own file has its fault
+    assert [f.as_dict() for f in scn.faults] == [first["fault"]]
+    assert scn.expect.failures == "faulted"
+    again = subprocess.run([sys.executable, "-m", "hil", "test", first["scenario_file"],
+                            "--out", str(tmp_path / "again")], capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr

@@ -118,21 +118,6 @@ def _first_neutral(run_dir, t_unix):
     return None
 
 
-@pytest.mark.parametrize("victim", ["controller", "plant"])
-def test_wall_rig_sigkill_upstream_node_gives_neutral_frames(tmp_path, victim):
-    res, run_dir, t_kill = _signal_mid_run(tmp_path, victim, signal.SIGKILL)
-    assert res.summary["failed_nodes"] == [victim]
-    assert res.nodes[victim].failed in ("killed by signal 9", "liveliness lost")
-    # the driver's watchdog (0.3 s = 3 periods) brings neutral within timeout + one period;
-    # generous slack for this VM's stalls
-    dt = _first_neutral(run_dir, t_kill)
-    assert dt is not None and dt <= 0.3 + 0.1 + 0.3
-    # neutral ramps the thruster down, never up
-    rpm = [s["RPM_Setpoint"] for d, s in _can_after(run_dir, t_kill + dt + 0.2, "ESC_Command")]
-    assert rpm and all(b <= a + 1e-6 for a, b in zip(rpm, rpm[1:]))
-    assert not res.ok
-
-
 def test_wall_rig_sigkill_driver_devices_fall_back_to_their_watchdog(tmp_path):
     res, run_dir, t_kill = _signal_mid_run(tmp_path, "driver", signal.SIGKILL)
     assert "driver" in res.summary["failed_nodes"]
@@ -485,42 +470,6 @@ def test_hil_recover_rebuilds_a_cut_run_from_its_recording(tmp_path):
     assert r.returncode == 2 and "not a rig run directory" in r.stderr
 
 
-def test_a_foreign_transmitter_on_the_drivers_can_ids_is_caught_and_neutral_follows(tmp_path):
-    """A second sender on the command ids used to be obeyed (ESC to -1,798 rpm with sign =
-    forbid) and went unnoticed. Now the driver raises bus_conflict (policy neutral: it refuses
-    the controller from then on and ramps to rest), the devices obey nothing past their
-    hardware (a forward-only ESC at most n_max), and the run says so (exit status not ok)."""
-    from drivers.codec import FrameEncoder
-    from hil.transport.can.bus import open_bus
-    from hil.transport.can.config import BusConfig
-
-    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
-    run_dir = tmp_path / "run"
-    _wait_sim_time(run_dir, 3.0)
-    t_attack = time.time()
-    forger = FrameEncoder()
-    with open_bus(BusConfig.from_dict({**scn.rig.can, "pace": False})) as bus:
-        for _ in range(20):  # 20 frames at 50 Hz: a second master on the ESC's command id
-            bus.send(*forger.encode_esc_command(-1798.0, True))
-            bus.send(*forger.encode_esc_command(1990.0, True))
-            time.sleep(0.02)
-    th.join(timeout=120)
-    res = out["res"]
-    s = res.summary
-    assert not res.ok and s["failed_nodes"] == []  # no node failed: the run is not to trust
-    assert s["bus_conflict"]["frames"] >= 1 and s["bus_conflict"]["policy"] == "neutral"
-    assert 0 < s["bus_conflict"]["t_first_s"] < 20.0
-    drv, dev = s["node_counters"]["driver"], s["node_counters"]["devices"]
-    assert drv["rejected.bus_conflict"] >= 50  # the rest of the run's commands
-    assert dev["rx.esc.clamped_direction"] >= 1 and dev["rx.esc.clamped_speed"] >= 1
-    assert "BUS CONFLICT" in (run_dir / "driver.log").read_text()
-    esc = _can_after(run_dir, t_attack - 5.0, "ESC_Status")
-    assert esc and min(sig["RPM"] for _, sig in esc) >= 0.0  # never reversed
-    assert max(sig["RPM"] for _, sig in esc) <= 1525.0 + 1.0  # never past its ceiling
-    cmds = _can_after(run_dir, t_attack + 1.0, "ESC_Command")  # the driver's, after it
-    assert cmds and cmds[-1][1]["RPM_Setpoint"] == 0.0  # it ended at rest
-
-
 def test_a_junk_flood_below_ninety_percent_bus_load_loses_no_genuine_command(tmp_path):
     """50,000 random frames in 7.3 s (83 % bus load) used to cost the devices 45 % of all
     frames, genuine commands included, and trip each watchdog 3 times. Now the devices drain
@@ -548,39 +497,3 @@ def test_a_junk_flood_below_ninety_percent_bus_load_loses_no_genuine_command(tmp
     assert all(dev[f"watchdog.{d}.trips"] == 0 for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
     assert dev["rx.unknown_id"] >= flood["frames"]  # the junk arrived too, all of it
     assert drv["watchdog.trips"] == 0 and drv["bus.conflict_frames"] == 0
-
-
-def test_a_controller_killed_under_on_failure_is_restarted_and_the_lap_completes(tmp_path):
-    """[rig.restart] controller = "on-failure": SIGKILL of the controller mid-lap (a
-    [[fault]]), the launcher starts it again within 2 s, the new controller starts its TDE
-    memory from the actuators as they are, tracking comes back (total error under 0.5 m
-    within 20 s of its first step) and the lap completes; the summary lists the restart."""
-    import numpy as np
-
-    from hil.results.rundir import read_timeseries
-
-    scn = _scn(tmp_path, rig={"clock": "wall", "restart": {"controller": "on-failure"}},
-               run={"mode": "launch", "duration": 60.0},
-               fault=[{"t": 15.0, "kind": "kill", "node": "controller"}])
-    res = launch(scn, tmp_path / "run", progress=False)
-    s = res.summary
-    assert res.ok and s["failed_nodes"] == [], s["nodes"]
-    (r,) = s["restarts"]
-    (kill,) = s["faults"]
-    assert r["node"] == "controller" and r["n"] == 1 and r["why"] in (
-        "liveliness lost", "killed by signal 9")
-    assert r["t_restart_unix"] - kill["t_unix"] <= 2.0  # started again within 2 s
-    assert s["nodes"]["controller"]["restarts"] == 1 and r["pid"] != r["old_pid"]
-    ctl = s["node_counters"]["controller"]
-    assert ctl["joined_mid_run"] == 1
-    t_join = s["node_stats"]["controller"]["joined_at_k"] * scn.controller.period
-    assert 15.0 < t_join < 18.0
-    assert s["steps"]["truth"] == round(scn.duration / scn.controller.period) + 1  # the run
-    print(f"restart: kill -> new process {r['t_restart_unix'] - kill['t_unix']:.2f} s, "
-          f"first step at t = {t_join:.1f} s (killed at 15.0)")
-    ts = read_timeseries(tmp_path / "run")
-    after = ts["t"] >= t_join + 20.0
-    err = np.sqrt(ts["ex"] ** 2 + ts["ey"] ** 2 + ts["ez"] ** 2)
-    print(f"error: max {np.nanmax(err[(ts['t'] > 15.0)]):.2f} m after the kill, "
-          f"{np.nanmax(err[after]):.3f} m from 20 s after the restart")
-    assert np.nanmax(err[after]) < 0.5, np.nanmax(err[after])

@@ -139,7 +139,11 @@ def _recording_readable(d: Path, summary: dict[str, Any]) -> Check:
 def _failures_named(exp: Any, summary: dict[str, Any], faults: list[dict]) -> Check:
     named = tuple(sorted(summary.get("failed_nodes", [])))
     problems = []
-    if named != tuple(exp.failed_nodes):
+    hit = {f["node"] for f in faults if f["kind"] in ("kill", "stop") and f["node"]}
+    if exp.failures == "faulted":
+        if set(named) - hit:
+            problems.append(f"named {list(named)}, but only {sorted(hit) or 'none'} were hit")
+    elif named != tuple(exp.failed_nodes):
         problems.append(f"named {list(named) or 'none'}, expected "
                         f"{list(exp.failed_nodes) or 'none'}")
     nodes = summary.get("nodes", {})
@@ -152,6 +156,8 @@ def _failures_named(exp: Any, summary: dict[str, Any], faults: list[dict]) -> Ch
                     x["node"] == f["node"] and x["t_restart_unix"] >= f["t_unix"]
                     for x in summary["restarts"]):
                 continue  # [rig.restart]: its failure became a restart
+            if f["kind"] == "stop" and exp.failures == "faulted":
+                continue  # a short stop may pass under the hang rule's 1 s
             if not r.get("failed") or t is None or t < f["t_unix"] - 0.5:
                 problems.append(f"{f['node']} ({f['kind']} at {f['t']:.1f} s) not named after it")
     return Check("failures_named", not problems,

@@ -72,8 +72,12 @@ def run_file(path: Path, out_dir: Path, overrides: dict[str, Any] | None = None)
     except (ScenarioError, ValueError, OSError) as e:
         res.error = f"cannot load: {e}"
         return res
+    return run_scenario(scn, out_dir / path.stem, res, t0)
+
+
+def run_scenario(scn: Any, run_dir: Path, res: CaseResult, t0: float) -> CaseResult:
+    """Run a loaded scenario into ``run_dir`` and check it into ``res``."""
     res.mode = scn.mode
-    run_dir = out_dir / path.stem
     res.run_dir = run_dir
     try:
         if scn.mode == "launch":

@@ -241,8 +241,10 @@ def _parser() -> argparse.ArgumentParser:
     add_vm_parser(sub)
     from hil.cli.sweep import add_parser as add_sweep_parser
     add_sweep_parser(sub)
+    from hil.cli.test import add_chaos_parser
     from hil.cli.test import add_parser as add_test_parser
     add_test_parser(sub)
+    add_chaos_parser(sub)
 
     p = sub.add_parser("recover", help="make a run whose launcher died whole: a complete "
                        "run.mcap and its summary.json",

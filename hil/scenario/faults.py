@@ -14,6 +14,7 @@ node = "controller"        # kill, stop: which rig process
 total_rms_max = 0.5        # m: summary table1_rms_m.total at most this
 max_error_max = 2.0        # m: summary max_error_m at most this
 failed_nodes = ["controller"]   # exactly these nodes named failed (default: none)
+failures = "exact"         # or "faulted": only nodes a kill/stop hit may fail (hil chaos)
 bus_conflict = false       # whether the driver must (true) or must not (false) see one
 skip = []                  # shared invariants this scenario opts out of, by name
 ```
@@ -139,6 +140,9 @@ class Expectations:
     total_rms_max: float | None = None
     max_error_max: float | None = None
     failed_nodes: tuple[str, ...] = ()
+    # "exact": the nodes named failed are failed_nodes; "faulted": only nodes a kill or stop
+    # hit may be named, and a killed one must be (what a drawn campaign can state: hil chaos)
+    failures: str = "exact"
     bus_conflict: bool = False
     skip: tuple[str, ...] = ()
 
@@ -146,7 +150,8 @@ class Expectations:
 def parse_expect(raw: Any) -> Expectations:
     if not isinstance(raw, dict):
         raise FaultError("expect must be a table ([expect])")
-    known = {"total_rms_max", "max_error_max", "failed_nodes", "bus_conflict", "skip"}
+    known = {"total_rms_max", "max_error_max", "failed_nodes", "failures", "bus_conflict",
+             "skip"}
     bad = sorted(set(raw) - known)
     if bad:
         raise FaultError(f"expect: unknown key(s) {', '.join(bad)} (known: "
@@ -161,6 +166,11 @@ def parse_expect(raw: Any) -> Expectations:
             raise FaultError(f"expect.failed_nodes must be a list of {', '.join(NODES)}, got "
                              f"{v!r}")
         kw["failed_nodes"] = tuple(sorted(v))
+    if "failures" in raw:
+        if raw["failures"] not in ("exact", "faulted"):
+            raise FaultError(f"expect.failures must be exact or faulted, got "
+                             f"{raw['failures']!r}")
+        kw["failures"] = raw["failures"]
     if "bus_conflict" in raw:
         if not isinstance(raw["bus_conflict"], bool):
             raise FaultError(f"expect.bus_conflict must be true or false, got "
