@@ -1,14 +1,15 @@
-"""Soak benchmark (issue 14): memory and timing of a long wall-clock run.
+"""Soak benchmark (issues 14, 15): memory, descriptors, threads and timing of a long run.
 
-`python bench/bench_soak.py [--seconds 600] [--every 5]`
+`python bench/bench_soak.py [--seconds 1800] [--every 10]`
 
-Runs `hil launch figure8 --clock wall` for ``--seconds`` (default 600) and samples the
-resident set size (VmRSS, /proc) of the launcher and of each of the four nodes every
-``--every`` seconds. The anchor is each process's own RSS at 2 minutes into the run (start-up
-allocations done): the target is at most 5 % growth from there to the end. Beside it, the
-plant's control-tick lateness per wall minute, from the run's ``summary.json``
-(``latency.control_tick_lateness_per_minute_s``): a lateness that creeps up over the run would
-show there.
+Runs `hil launch figure8 --clock wall` for ``--seconds`` (default 1800) and samples, for the
+launcher and each of the four nodes, every ``--every`` seconds: the resident set size (VmRSS),
+the open file descriptors (/proc/PID/fd) and the threads (/proc/PID/status Threads). The
+anchor is each process's own value at 2 minutes into the run (start-up done): the targets are
+at most 5 % RSS and FD growth from there to the end, and the same thread count. Beside it,
+the plant's control-tick lateness per wall minute (``summary.json``
+``latency.control_tick_lateness_per_minute_s``), the p99 of the last five minutes against the
+first five (target at most 1.2x).
 """
 
 from __future__ import annotations
@@ -29,20 +30,27 @@ from hil.testing import as_sets, isolated_rig  # noqa: E402
 ANCHOR_S = 120.0
 
 
-def _rss_mib(pid: int) -> float | None:
+def _sample(pid: int) -> tuple[float, int, int] | None:
+    """(RSS MiB, open FDs, threads) of a process, None if it is gone."""
     try:
+        rss = threads = None
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
+                rss = int(line.split()[1]) / 1024.0
+            elif line.startswith("Threads:"):
+                threads = int(line.split()[1])
+        fds = len(list(Path(f"/proc/{pid}/fd").iterdir()))
     except OSError:
         return None
-    return None
+    if rss is None or threads is None:
+        return None
+    return rss, fds, threads
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=600.0)
-    ap.add_argument("--every", type=float, default=5.0)
+    ap.add_argument("--seconds", type=float, default=1800.0)
+    ap.add_argument("--every", type=float, default=10.0)
     ap.add_argument("--no-doc", action="store_true", help="print only")
     args = ap.parse_args()
     if args.seconds < ANCHOR_S + 60:
@@ -63,13 +71,13 @@ def main() -> int:
             time.sleep(0.2)
     procs = {"launcher": launcher.pid, **pids}
     t0 = time.monotonic()
-    samples: dict[str, list[tuple[float, float]]] = {n: [] for n in procs}
+    samples: dict[str, list[tuple[float, float, int, int]]] = {n: [] for n in procs}
     while launcher.poll() is None:
         t = time.monotonic() - t0
         for name, pid in procs.items():
-            r = _rss_mib(pid)
+            r = _sample(pid)
             if r is not None:
-                samples[name].append((t, r))
+                samples[name].append((t, *r))
         time.sleep(args.every)
     log.close()
     if launcher.returncode != 0:
@@ -78,24 +86,32 @@ def main() -> int:
     summary = json.loads((out / "summary.json").read_text())
 
     rows = []
-    worst = 0.0
+    worst = worst_fd = 0.0
+    threads_same = True
     for name, xs in samples.items():
-        after = [(t, r) for t, r in xs if t >= ANCHOR_S]
+        after = [x for x in xs if x[0] >= ANCHOR_S]
         if len(after) < 2:
             continue
-        anchor, end = after[0][1], after[-1][1]
-        start = xs[0][1]
-        peak = max(r for _, r in after)
+        (_, anchor, fd0, _), (_, end, fd1, _) = after[0], after[-1]
+        peak = max(x[1] for x in after)
         growth = 100.0 * (end - anchor) / anchor
         worst = max(worst, 100.0 * (peak - anchor) / anchor)
-        rows.append(f"| {name} | {start:.1f} | {anchor:.1f} | {end:.1f} | {peak:.1f} | "
-                    f"{growth:+.2f} % |")
+        fd_peak = max(x[2] for x in after)
+        worst_fd = max(worst_fd, 100.0 * (fd_peak - fd0) / fd0)
+        ths = sorted({x[3] for x in after})
+        threads_same = threads_same and len(ths) == 1
+        rows.append(f"| {name} | {xs[0][1]:.1f} | {anchor:.1f} | {end:.1f} | {peak:.1f} | "
+                    f"{growth:+.2f} % | {fd0} -> {fd1} (peak {fd_peak}) | "
+                    f"{', '.join(map(str, ths))} |")
     lat = summary["latency"]
     per_min = lat.get("control_tick_lateness_per_minute_s", [])
     mrows = [f"| {int(r['minute'])}{' (partial)' if r.get('partial') else ''} | {int(r['n'])} | "
              f"{1e3 * r['p50']:.3f} | {1e3 * r['p99']:.3f} | {1e3 * r['max']:.2f} |"
              for r in per_min]
     tot = lat["control_tick_lateness_s"]
+    full = [r for r in per_min if not r.get("partial")]
+    first5 = max((r["p99"] for r in full[:5]), default=float("nan"))
+    last5 = max((r["p99"] for r in full[-5:]), default=float("nan"))
     body = f"""
 `python bench/bench_soak.py --seconds {args.seconds:g}`: one `hil launch figure8 --clock wall`
 of {args.seconds:g} s (total RMS {summary['table1_rms_m']['total']:.4f} m, {summary['steps']['truth']}
@@ -103,11 +119,15 @@ steps, {summary['steps']['missing_command']} without a command), the resident se
 of every process sampled every {args.every:g} s. Anchor: each process's own RSS at
 {ANCHOR_S:g} s into the run; target at most 5 % growth after it.
 
-| process | RSS at start, MiB | at {ANCHOR_S:g} s (anchor) | at the end | peak after the anchor | end vs anchor |
-|---|---|---|---|---|---|
+| process | RSS at start, MiB | at {ANCHOR_S:g} s (anchor) | at the end | peak after the anchor | end vs anchor | open FDs, anchor -> end | threads after the anchor |
+|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 
-Largest rise of any process above its anchor (peak): **{worst:.2f} %** (target <= 5 %).
+Largest RSS rise of any process above its anchor (peak): **{worst:.2f} %** (target <= 5 %);
+largest FD rise: **{worst_fd:.1f} %** (target <= 5 %); threads constant in every process:
+**{'yes' if threads_same else 'NO'}**. Tick-lateness p99, worst minute of the last five
+against the worst of the first five: **{last5 / first5:.2f}x** ({1e3 * last5:.3f} ms /
+{1e3 * first5:.3f} ms; target <= 1.2x).
 
 Control-tick lateness of the plant's 10 Hz timer per wall minute (`summary.json`
 `latency.control_tick_lateness_per_minute_s`), ms; the whole run: p50

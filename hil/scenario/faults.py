@@ -86,6 +86,12 @@ def _number(d: Mapping[str, Any], key: str, where: str, lo: float, hi: float) ->
     return float(v)
 
 
+def _choice(d: Mapping[str, Any], key: str, where: str, options: tuple[str, ...]) -> str:
+    if d[key] not in options:
+        raise FaultError(f"{where}.{key} must be one of {', '.join(options)}, got {d[key]!r}")
+    return str(d[key])
+
+
 def parse_faults(raw: Any) -> tuple[FaultSpec, ...]:
     """The ``[[fault]]`` list, validated, sorted by time."""
     if not isinstance(raw, list):
@@ -110,27 +116,15 @@ def parse_faults(raw: Any) -> tuple[FaultSpec, ...]:
         if missing:
             raise FaultError(f"{where} ({kind}): {', '.join(missing)} missing")
         kw: dict[str, Any] = {"t": _number(f, "t", where, 0.0, 1e6), "kind": kind}
-        if "node" in f:
-            if f["node"] not in NODES:
-                raise FaultError(f"{where}.node must be one of {', '.join(NODES)}, got "
-                                 f"{f['node']!r}")
-            kw["node"] = f["node"]
+        for key, options in (("node", NODES), ("key", GARBAGE_KEYS), ("payload", PAYLOADS)):
+            if key in f:
+                kw[key] = _choice(f, key, where, options)
         if "duration" in f:
             kw["duration"] = _number(f, "duration", where, 1e-3, MAX_DURATION)
         if "rate" in f:
             kw["rate"] = _number(f, "rate", where, 0.1, MAX_RATE)
         elif kind in ("garbage", "foreign_frames"):
             kw["rate"] = 20.0 if kind == "garbage" else 50.0
-        if "key" in f:
-            if f["key"] not in GARBAGE_KEYS:
-                raise FaultError(f"{where}.key must be one of {', '.join(GARBAGE_KEYS)}, got "
-                                 f"{f['key']!r}")
-            kw["key"] = f["key"]
-        if "payload" in f:
-            if f["payload"] not in PAYLOADS:
-                raise FaultError(f"{where}.payload must be one of {', '.join(PAYLOADS)}, got "
-                                 f"{f['payload']!r}")
-            kw["payload"] = f["payload"]
         out.append(FaultSpec(**kw))
     return tuple(sorted(out, key=lambda s: s.t))
 
