@@ -115,9 +115,10 @@ def main() -> int:
     body = f"""
 `python bench/bench_soak.py --seconds {args.seconds:g}`: one `hil launch figure8 --clock wall`
 of {args.seconds:g} s (total RMS {summary['table1_rms_m']['total']:.4f} m, {summary['steps']['truth']}
-steps, {summary['steps']['missing_command']} without a command), the resident set size (VmRSS)
-of every process sampled every {args.every:g} s. Anchor: each process's own RSS at
-{ANCHOR_S:g} s into the run; target at most 5 % growth after it.
+steps, {summary['steps']['missing_command']} without a command); the resident set size (VmRSS),
+open file descriptors and threads of every process sampled every {args.every:g} s, on an
+otherwise idle machine. Anchor: each process's own values at {ANCHOR_S:g} s into the run;
+targets at most 5 % RSS and FD growth after it, threads constant.
 
 | process | RSS at start, MiB | at {ANCHOR_S:g} s (anchor) | at the end | peak after the anchor | end vs anchor | open FDs, anchor -> end | threads after the anchor |
 |---|---|---|---|---|---|---|---|
