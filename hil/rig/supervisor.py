@@ -350,7 +350,7 @@ class Supervisor:
             r.restarts += 1
             r.failed, r.t_failed, r.t_failed_unix, r.returncode, r.restart_at = \
                 "", None, None, None, None
-            self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far is not
+            self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far: no hang
             self._start_node(r.name, self.scen_file, append_log=True)
             self.restarts[-1]["pid"] = r.pid
 
