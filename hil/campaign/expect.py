@@ -82,7 +82,8 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
         "frames_within_limits": lambda: _frames_within_limits(d, drv),
         "recording_readable": lambda: _recording_readable(d, summary),
         "failures_named": lambda: _failures_named(exp, summary, faults),
-        "neutral_after_loss": lambda: _neutral_after_loss(d, drv, dev, faults),
+        "neutral_after_loss": lambda: _neutral_after_loss(d, drv, dev, faults,
+                                                          summary.get("restarts", [])),
         "esc_within_hardware": lambda: _esc_within_hardware(d, dev),
     }
     for name in INVARIANTS:
@@ -166,7 +167,8 @@ def _failures_named(exp: Any, summary: dict[str, Any], faults: list[dict]) -> Ch
                            for n in named if nodes.get(n, {}).get("t_failed_s") is not None))
 
 
-def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict]) -> Check:
+def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict],
+                        restarts: list[dict[str, Any]]) -> Check:
     from hil.rig.recorder import read_mcap
     from hil.transport.can.capture import read_capture
 
@@ -174,7 +176,7 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict]) -> Chec
     if not losses:
         return Check("neutral_after_loss", True, "no node was lost")
     first = min(losses, key=lambda f: f["t_unix"])
-    back = [r["t_restart_unix"] for r in summary_restarts(d)
+    back = [r["t_restart_unix"] for r in restarts
             if r["node"] == first["node"] and r["t_restart_unix"] >= first["t_unix"]]
     if first["node"] in ("controller", "plant"):
         bound = drv.watchdog_timeout + drv.neutral_time + SLACK_S
@@ -209,15 +211,6 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict]) -> Chec
                          f"(bound {bound:.2f} s)" if len(safe) == 5 else
                          f"devices on their safe output: {sorted(safe) or 'none'} of 5"))
     return Check("neutral_after_loss", True, f"{first['node']} lost: no bound stated for it")
-
-
-def summary_restarts(d: Path) -> list[dict[str, Any]]:
-    import json
-
-    try:
-        return list(json.loads((d / "summary.json").read_text()).get("restarts", []))
-    except (OSError, ValueError):
-        return []
 
 
 def _ramping_down(d: Path, drv: Any, lost: dict[str, Any], t_back: float) -> Check:

@@ -144,8 +144,7 @@ class DriverNode(RigNode):
                 self.capture.write(f, rx=True)
             with self.lock:
                 ev = self.drv.receive(t_end_step, f.arbitration_id, f.data, f.is_extended_id)
-                if ev.outcome == "conflict" and self.drv.counters["bus.conflict_frames"] == 1:
-                    self._report_conflict(f.arbitration_id, f.is_extended_id)
+                self._report_conflict(ev, f)
             if ev.heard is not None:
                 seen.add(ev.heard)
                 if seen >= STATUS_IDS:
@@ -164,8 +163,7 @@ class DriverNode(RigNode):
             with self.lock:
                 now = self.clock.now()
                 ev = self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
-                if ev.outcome == "conflict" and self.drv.counters["bus.conflict_frames"] == 1:
-                    self._report_conflict(f.arbitration_id, f.is_extended_id)
+                self._report_conflict(ev, f)
                 fb = None
                 if now - self.last_fb >= FEEDBACK_PERIOD:
                     self.last_fb = now
@@ -173,9 +171,12 @@ class DriverNode(RigNode):
             if fb is not None:
                 self.node.publish("feedback", fb)
 
-    def _report_conflict(self, arbitration_id: int, ext: bool) -> None:
+    def _report_conflict(self, ev: Any, f: Any) -> None:
+        """One line in the log for the first frame of another transmitter on our ids."""
+        if ev.outcome != "conflict" or self.drv.counters["bus.conflict_frames"] != 1:
+            return
         policy = self.drv.config.on_bus_conflict
-        ident = f"0x{arbitration_id:08X}" if ext else f"0x{arbitration_id:03X}"
+        ident = f"0x{f.arbitration_id:08X}" if f.is_extended_id else f"0x{f.arbitration_id:03X}"
         sys.stderr.write(
             f"driver: BUS CONFLICT at t = {self.drv.bus_conflict:.3f} s: frame {ident} on the "
             f"driver's own ids, not sent by it — another transmitter commands the devices; "
