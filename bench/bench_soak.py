@@ -1,6 +1,6 @@
 """Soak benchmark (issues 14, 15): memory, descriptors, threads and timing of a long run.
 
-`python bench/bench_soak.py [--seconds 1800] [--every 10]`
+`python bench/bench_soak.py [--seconds 1800] [--every 10] [--chaos [--fault-every 60]]`
 
 Runs `hil launch figure8 --clock wall` for ``--seconds`` (default 1800) and samples, for the
 launcher and each of the four nodes, every ``--every`` seconds: the resident set size (VmRSS),
@@ -10,6 +10,14 @@ at most 5 % RSS and FD growth from there to the end, and the same thread count. 
 the plant's control-tick lateness per wall minute (``summary.json``
 ``latency.control_tick_lateness_per_minute_s``), the p99 of the last five minutes against the
 first five (target at most 1.2x).
+
+``--chaos``: the same run with a fault every ``--fault-every`` s (default 60), each drawn as
+``hil chaos`` draws them (seed 1: kind, target, time in the minute, length) from every kind
+but those aimed at the plant (the simulation cannot be restarted: a plant killed ends the run),
+a second driver (its bus conflict latches the driver to neutral for the rest of the run, by
+design) and ``bus_down`` (a socketcan rig's); ``[rig.restart]`` brings back a controller, driver or
+devices that a fault killed or hung. The run is then held to the shared invariants
+(``hil test``'s, only faulted nodes may fail) and the same growth targets.
 """
 
 from __future__ import annotations
@@ -52,13 +60,20 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=1800.0)
     ap.add_argument("--every", type=float, default=10.0)
     ap.add_argument("--no-doc", action="store_true", help="print only")
+    ap.add_argument("--chaos", action="store_true", help="a drawn fault every --fault-every s")
+    ap.add_argument("--fault-every", type=float, default=60.0)
     args = ap.parse_args()
     if args.seconds < ANCHOR_S + 60:
         ap.error(f"--seconds must be at least {ANCHOR_S + 60:g} (anchor at {ANCHOR_S:g} s)")
     tmp = Path(tempfile.mkdtemp(prefix="hil-soak-"))
     out = tmp / "run"
     rig = isolated_rig("soak")
-    cmd = [sys.executable, "-m", "hil", "launch", "figure8", "--clock", "wall", "--duration",
+    target = "figure8"
+    faults: list[dict] = []
+    if args.chaos:
+        faults = _chaos_faults(args.seconds, args.fault_every)
+        target = str(_chaos_scenario(tmp / "soak-chaos.toml", faults))
+    cmd = [sys.executable, "-m", "hil", "launch", target, "--clock", "wall", "--duration",
            str(args.seconds), "--quiet", "--no-plots", "--json", "--out", str(out),
            *sum((["--set", s] for s in as_sets(rig)), [])]
     log = open(tmp / "launch.log", "wb")
@@ -80,10 +95,28 @@ def main() -> int:
                 samples[name].append((t, *r))
         time.sleep(args.every)
     log.close()
-    if launcher.returncode != 0:
+    summary_path = out / "summary.json"
+    if launcher.returncode != 0 and not (args.chaos and summary_path.exists()):
         print((tmp / "launch.log").read_text()[-3000:], file=sys.stderr)
         return 1
-    summary = json.loads((out / "summary.json").read_text())
+    summary = json.loads(summary_path.read_text())
+    verdict = ""
+    if args.chaos:  # a faulted run is judged by the invariants, not by its exit code
+        from hil.campaign.expect import evaluate
+        from hil.scenario.loader import load_scenario
+
+        checks = evaluate(load_scenario(out / "scenario.toml"), out, summary)
+        broken = [c for c in checks if not c.ok]
+        kinds: dict[str, int] = {}
+        for f in faults:
+            kinds[f["kind"]] = kinds.get(f["kind"], 0) + 1
+        verdict = (f"{len(faults)} faults drawn ({', '.join(f'{k} {n}' for k, n in sorted(kinds.items()))}), "
+                   f"{len(summary.get('faults', []))} announced (cont and bus_up included), "
+                   f"{len(summary.get('restarts', []))} restarts, failed nodes "
+                   f"{summary.get('failed_nodes') or 'none'}, fault errors "
+                   f"{summary.get('fault_errors') or 'none'}; shared invariants: "
+                   + ("all held" if not broken else
+                      "BROKEN: " + "; ".join(f"{c.name}: {c.evidence}" for c in broken)))
 
     rows = []
     worst = worst_fd = 0.0
@@ -112,13 +145,14 @@ def main() -> int:
     full = [r for r in per_min if not r.get("partial")]
     first5 = max((r["p99"] for r in full[:5]), default=float("nan"))
     last5 = max((r["p99"] for r in full[-5:]), default=float("nan"))
+    flag = f" --chaos --fault-every {args.fault_every:g}" if args.chaos else ""
     body = f"""
-`python bench/bench_soak.py --seconds {args.seconds:g}`: one `hil launch figure8 --clock wall`
+`python bench/bench_soak.py --seconds {args.seconds:g}{flag}`: one `hil launch {'with a drawn fault every ' + format(args.fault_every, 'g') + ' s' if args.chaos else 'figure8'} --clock wall`
 of {args.seconds:g} s (total RMS {summary['table1_rms_m']['total']:.4f} m, {summary['steps']['truth']}
 steps, {summary['steps']['missing_command']} without a command); the resident set size (VmRSS),
 open file descriptors and threads of every process sampled every {args.every:g} s, on an
 otherwise idle machine. Anchor: each process's own values at {ANCHOR_S:g} s into the run;
-targets at most 5 % RSS and FD growth after it, threads constant.
+targets at most 5 % RSS and FD growth after it, threads constant.{chr(10) + chr(10) + verdict + chr(10) if verdict else ''}
 
 | process | RSS at start, MiB | at {ANCHOR_S:g} s (anchor) | at the end | peak after the anchor | end vs anchor | open FDs, anchor -> end | threads after the anchor |
 |---|---|---|---|---|---|---|---|
@@ -141,9 +175,47 @@ Control-tick lateness of the plant's 10 Hz timer per wall minute (`summary.json`
 """
     print(body)
     if not args.no_doc:
-        write_section("soak", f"Long wall-clock run ({args.seconds:g} s): memory and "
-                      f"tick lateness", body)
+        if args.chaos:
+            write_section("soak-chaos", f"Long wall-clock run with a fault every "
+                          f"{args.fault_every:g} s ({args.seconds:g} s): memory, tick "
+                          f"lateness, invariants", body)
+        else:
+            write_section("soak", f"Long wall-clock run ({args.seconds:g} s): memory and "
+                          f"tick lateness", body)
     return 0
+
+
+def _chaos_faults(seconds: float, every: float) -> list[dict]:
+    """One drawn fault in each ``every`` s of the run after its first (none at the plant, no
+    second driver, no bus_down), at its drawn time within that window."""
+    from hil.campaign.chaos import draw
+    from hil.scenario.faults import DRAWN_KINDS
+
+    out = []
+    for w in range(1, int((seconds - 30.0) // every)):
+        for j in range(100):  # redraw one aimed at the plant, or a second driver (its bus
+            # conflict latches the driver to neutral for the rest of the run, by design)
+            f = draw(1, w * 100 + j, DRAWN_KINDS, every, "wall")["fault"]
+            if f.get("node") != "plant" and f.get("payload") != "second_driver":
+                break
+        out.append({**f, "t": round(w * every + f["t"], 2)})
+    return out
+
+
+def _chaos_scenario(path: Path, faults: list[dict]) -> Path:
+    """figure8 with ``faults`` and every restartable node on-failure (at most 100 times)."""
+    def value(v: object) -> str:
+        return json.dumps(v)  # numbers and strings: TOML and JSON agree
+
+    lines = ['[run]', 'name = "soak-chaos"', 'mode = "launch"', '[expect]',
+             'failures = "faulted"', '[rig.restart]']
+    lines += [f'{n} = {{ policy = "on-failure", limit = 100 }}'
+              for n in ("controller", "driver", "devices")]
+    for f in faults:
+        lines.append("[[fault]]")
+        lines += [f"{k} = {value(v)}" for k, v in f.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 if __name__ == "__main__":

@@ -111,11 +111,18 @@ BUS_CONFLICT_POLICIES = ("neutral", "report")
 # the next on time), and a little more (a fraction of the limit) for sensor noise
 STATUS_SLACK_S = 0.1
 STATUS_TOLERANCE = 0.02
-# a status stream whose rolling counter jumped this often in its last COUNTER_WINDOW frames
-# is implausible (a lost frame now and then jumps it once; two senders interleaved, nearly
-# every frame)
+# a status whose rolling counter does not follow its predecessor's is not used (a lost frame
+# costs the one after it; a second sender's frame, interleaved, is never taken), and a stream
+# whose counter jumped this often in its last COUNTER_WINDOW frames is implausible (a lost
+# frame now and then jumps it once; two senders interleaved, nearly every frame)
 COUNTER_JUMPS = 4
 COUNTER_WINDOW = 16
+# statuses after a jump, each within reach of the one before it and in counter order, spanning
+# at least STATUS_STREAK_S (three lockstep steps, 15 statuses at 50 Hz), after which the
+# device is believed to be where they say (it really moved: a reboot, a trip); a status within
+# reach of where it was ends the streak
+STATUS_STREAK = 3
+STATUS_STREAK_S = 0.3
 
 
 class DriverConfigError(ValueError):
@@ -543,6 +550,12 @@ class ActuatorDriver:
         # not, and whether each of its last COUNTER_WINDOW counters jumped
         self._rx_last: list[tuple[float, float | None, int | None] | None] = [None] * 5
         self._jumps: list[deque[bool]] = [deque(maxlen=COUNTER_WINDOW) for _ in range(5)]
+        # the physics check's reference: where each device was (t, value: its last status
+        # within reach of the one before), and how many statuses elsewhere in a row agreed
+        # with each other (a device that really moved)
+        self._rx_ref: list[tuple[float, float] | None] = [None] * 5
+        self._streak = [0] * 5
+        self._streak_t0 = [0.0] * 5
         self._halt_reason = "stopped"
         self._conflict_t: float | None = None
         self._sent: dict[tuple[int, bool], deque] = {}  # own frames released, to know echoes
@@ -976,7 +989,12 @@ class ActuatorDriver:
         st = ev.status
         if st is not None:
             why = self._implausible(t, st)
-            if why is not None:
+            if why == "sequence":  # not used, not a fault: the counter has to follow first
+                key = f"feedback.out_of_sequence.{_DEVICES[st.device]}"
+                c[key] = c.get(key, 0) + 1
+                ev = RxEvent("out_of_sequence", None, ev.heard)
+                st = None
+            elif why is not None:
                 key = f"feedback.implausible.{_DEVICES[st.device]}.{why}"
                 c[key] = c.get(key, 0) + 1
                 ev = RxEvent("implausible", None, ev.heard)
@@ -1012,32 +1030,60 @@ class ActuatorDriver:
         return RxEvent("conflict")
 
     def _implausible(self, t: float, st: Any) -> str | None:
-        """Why a decoded status cannot be the device's own (None: it can): a rolling counter
-        that keeps jumping, a value past what the device can reach, or one that moved faster
-        than the device can since its previous status."""
+        """Why a decoded status cannot be used (None: it can): a rolling counter that keeps
+        jumping, a value past what the device can reach, one that moved faster than the
+        device can since its previous status — or ``"sequence"``: its counter does not follow
+        the previous one's (not a fault: a lost frame, or another sender's frame)."""
         i = st.device
         prev = self._rx_last[i]
         v = st.values[0] if st.values else None
         self._rx_last[i] = (t, v, st.counter)
+        jumped = counter_bad = False
         if st.counter is not None and st.counter_modulo and prev is not None \
                 and prev[2] is not None:
             jumps = self._jumps[i]
-            jumps.append((st.counter - prev[2]) % st.counter_modulo != 1)
-            if sum(jumps) >= COUNTER_JUMPS:
-                return "counter"
+            jumped = (st.counter - prev[2]) % st.counter_modulo != 1
+            jumps.append(jumped)
+            counter_bad = sum(jumps) >= COUNTER_JUMPS
         if v is None or not _isfinite(v):
-            return None
+            return "counter" if counter_bad else "sequence" if jumped else None
         cfg = self._cfg
         if i == 0:
             vmax, rate, tol = cfg.status_n_max, cfg.status_ndot_max, cfg.thruster.n_max
         else:
             vmax, rate, tol = cfg.status_fin_max, cfg.status_fin_rate, cfg.fins.delta_max
         tol *= STATUS_TOLERANCE
+
+        def reach(a: tuple[float, Any] | None) -> bool:  # v within the device's reach of a
+            return a is None or a[1] is None or rate == math.inf or \
+                abs(v - a[1]) <= rate * (max(0.0, t - a[0]) + STATUS_SLACK_S) + tol
+
+        # against where the device was (the last status within its reach of the one before,
+        # used or not: a status refused for its counter still says where the device is), not
+        # the last heard; one there ends any streak of statuses elsewhere (a second sender's)
+        near = abs(v) <= vmax + tol and reach(self._rx_ref[i])
+        if near:
+            self._streak[i] = 0
+            self._rx_ref[i] = (t, v)
+        if counter_bad:
+            return "counter"
         if abs(v) > vmax + tol:
+            self._streak[i] = 0
             return "range"
-        if rate < math.inf and prev is not None and prev[1] is not None \
-                and abs(v - prev[1]) > rate * (max(0.0, t - prev[0]) + STATUS_SLACK_S) + tol:
-            return "rate"
+        if not near:
+            # a device that really moved (a reboot, a trip) is believed again once the
+            # statuses after the jump agree with it and each other, in counter order, for
+            # STATUS_STREAK_S with none where it was (a second sender's lies never get there:
+            # the device's own statuses keep coming between them)
+            if self._streak[i] and reach(prev) and not jumped:
+                self._streak[i] += 1
+            else:
+                self._streak[i], self._streak_t0[i] = 1, t
+            if self._streak[i] <= STATUS_STREAK or t - self._streak_t0[i] < STATUS_STREAK_S:
+                return "rate"
+        if jumped:
+            return "sequence"
+        self._rx_ref[i], self._streak[i] = (t, v), 0
         return None
 
     def feedback(self, t: float) -> Feedback:
@@ -1072,8 +1118,10 @@ class ActuatorDriver:
             return ds, dr
         out: list[float | None] = []
         for row in self._unmix:  # type: ignore[union-attr]
-            if any(k and x is None for k, x in zip(row, a)):
+            used = [(k, x) for k, x in zip(row, a) if k]
+            vals = [x for _, x in used if x is not None]
+            if len(vals) < len(used):
                 out.append(None)
             else:
-                out.append(sum(k * x for k, x in zip(row, a) if k))
+                out.append(sum(k * x for (k, _), x in zip(used, vals)))
         return out[0], out[1]

@@ -95,9 +95,17 @@ class _Stream:
 class Sensors:
     """Stateful sensor suite; ``measure`` is called once per control sample."""
 
-    def __init__(self, cfg: SensorConfig, seed: int, dt: float):
+    def __init__(self, cfg: SensorConfig, seed: int, dt: float,
+                 outages: Sequence[tuple[float, float, str]] = ()):
+        """``outages``: (from, until, "dvl" | "position") — scheduled losses of a sensor (a
+        scenario's ``sensor`` faults): its outputs are NaN for from <= t < until."""
         self.cfg = cfg
         self.dt = dt
+        for t0, t1, which in outages:
+            if which not in ("dvl", "position") or not (math.isfinite(t0) and t1 >= t0):
+                raise SensorConfigError(f"a sensor outage is (from, until, dvl|position), got "
+                                        f"{(t0, t1, which)!r}")
+        self.outages = tuple(outages)
         self._pos = _Stream((seed, 1))
         self._att = _Stream((seed, 2))
         self._gyro = _Stream((seed, 3))
@@ -168,6 +176,13 @@ class Sensors:
             gu += self._glitch
             self._glitch_left -= 1
         self.dvl_valid = self._dropout_left <= 0.0
+        if self.outages:  # scheduled: the random streams above are drawn all the same
+            for t0, t1, which in self.outages:
+                if t0 <= t < t1:
+                    if which == "dvl":
+                        self.dvl_valid = False
+                    else:
+                        mx = my = mz = math.nan
         if not self.dvl_valid:
             nan = math.nan
             return Measurement(t, mx, my, mz, mph, mth, mps, nan, mq, mr, nan, nan, nan)

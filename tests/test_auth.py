@@ -31,3 +31,15 @@ def test_the_key_comes_from_the_environment_only_well_formed():
     with pytest.raises(ValueError, match="16 bytes"):
         key_from_env({ENV: "00ff"})
     assert new_key() != new_key()
+
+
+def test_the_replay_guard_refuses_a_second_copy_within_its_window_only():
+    from hil.transport.auth import ReplayGuard
+
+    g = ReplayGuard(window=3)
+    macs = [bytes([i]) * MAC_BYTES for i in range(5)]
+    assert [g.replayed(m) for m in macs[:3]] == [False] * 3
+    assert g.replayed(macs[1])  # a copy: refused
+    assert not g.replayed(macs[3])  # a new one pushes the oldest (0) out of the window
+    assert not g.replayed(macs[0])  # ... so 0 is no longer known (the window is bounded)
+    assert g.replayed(macs[3]) and g.replayed(macs[0])

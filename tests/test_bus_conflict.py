@@ -87,10 +87,55 @@ def test_a_status_that_moves_faster_than_the_esc_can_is_not_used():
     assert drv.counters["feedback.implausible.esc.rate"] == 1
     ev = drv.receive(0.22, *_esc_status(enc, 1798.0))
     assert ev.outcome == "implausible" and drv.counters["feedback.implausible.esc.range"] == 1
-    # a device that really jumped (a reboot) is believed again from its next status on
     assert drv.receive(0.24, *_esc_status(enc, 1790.0)).outcome == "implausible"  # range
-    assert drv.receive(0.26, *_esc_status(enc, 0.0)).outcome == "implausible"  # 1790 -> 0
+    # the reference is the last status *used* (90 rpm), not the last one heard (1790 rpm)
+    assert drv.receive(0.26, *_esc_status(enc, 0.0)).outcome == "accepted"
     assert drv.receive(0.28, *_esc_status(enc, 5.0)).outcome == "accepted"
+
+
+def test_a_device_that_really_jumped_is_believed_after_a_streak_of_consistent_statuses():
+    drv = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))
+    enc = FrameEncoder()
+    for k in range(5):
+        drv.receive(0.02 * k, *_esc_status(enc, 0.0))
+    # the ESC rebooted into a running state (a trip, a brown-out): 1200 rpm, steady
+    got = [drv.receive(0.1 + 0.02 * k, *_esc_status(enc, 1200.0)).outcome for k in range(20)]
+    # the jump, then statuses agreeing with it for 0.3 s (STATUS_STREAK_S): believed then
+    assert got[:15] == ["implausible"] * 15 and got[-4:] == ["accepted"] * 4
+    assert drv.feedback(0.5).n == pytest.approx(1200.0)
+    # a burst of self-consistent forgeries (their own counter, in order) all at one moment is
+    # never believed, however long; the device's own next status ends it
+    forger = FrameEncoder()
+    burst = [drv.receive(0.5, *_esc_status(forger, 300.0)).outcome for _ in range(50)]
+    assert "accepted" not in burst and drv.feedback(0.5).n == pytest.approx(1200.0)
+    # a forger that outnumbers the device 5 to 1 (as in lockstep: five of its statuses a
+    # step against the ESC's one), for seconds: its self-consistent lies are never used
+    # step, or two to one, for seconds (long enough for a reference that only the statuses
+    # used refresh to age until the lie is within the ESC's reach of it): never used
+    import random
+
+    pattern = random.Random(3)  # or as many as the forger got in, step by step (0 to 4)
+    for ratio in (5, 2, 1, None):
+        drv3 = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))
+        dev, forger = FrameEncoder(), FrameEncoder()
+        used = []
+        for step in range(60):
+            t = 0.1 * step
+            if step >= 10:
+                for _ in range(pattern.choice((0, 1, 2, 4)) if ratio is None else ratio):
+                    drv3.receive(t, *_esc_status(forger, 387.0))
+            drv3.receive(t, *_esc_status(dev, 1200.0 + step))
+            used.append(drv3.feedback(t).n)
+        assert 387.0 not in used and used[-1] is not None, ratio
+    # a lone wild frame between good ones never starts a streak that lands
+    drv2 = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))
+    enc2 = FrameEncoder()
+    seen = []
+    for k in range(30):
+        v = 1400.0 if k % 2 else 0.0
+        drv2.receive(0.02 * k, *_esc_status(enc2, v))
+        seen.append(drv2.feedback(0.02 * k).n)
+    assert 1400.0 not in seen and drv2.counters["feedback.implausible.esc.rate"] == 15
 
 
 def test_two_senders_of_one_status_interleaved_are_implausible_a_lost_frame_is_not():
@@ -105,11 +150,16 @@ def test_two_senders_of_one_status_interleaved_are_implausible_a_lost_frame_is_n
             dev.encode_esc_status(100.0, 1.0, 24.0, 25.0)  # one frame lost on the way
         else:
             out.append(drv.receive(t, *_esc_status(dev, 100.0)).outcome)
-    assert set(out) == {"accepted"}  # one jump: a lost frame
-    # a forger whose values look right (101 rpm): its counter gives it away
+    # one jump (a lost frame): the frame after it waits for the next to confirm the sequence,
+    # not a fault; the stream goes on
+    assert out.count("out_of_sequence") == 1 and out.count("accepted") == len(out) - 1
+    assert out[5] == "out_of_sequence" and drv.counters["feedback.out_of_sequence.esc"] == 1
+    assert not any(k.startswith("feedback.implausible") and v for k, v in drv.counters.items())
+    # a forger whose values look right (101 rpm): its counter gives it away — none of its
+    # frames is ever used, and the stream is implausible within a few frames
     got = [drv.receive(1.0 + 0.01 * k, *_esc_status(src, v)).outcome
            for k in range(20) for src, v in ((dev, 100.0), (forger, 101.0))]
-    assert got[:4].count("implausible") <= 2 and got[8:].count("accepted") == 0
+    assert "accepted" not in got[1::2] and got[8:].count("accepted") == 0
     assert drv.counters["feedback.implausible.esc.counter"] >= 30
     # one with values far off is refused on its first frame, by the ESC's physics
     drv2 = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))

@@ -11,7 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from hil.campaign.expect import _esc_within_hardware, _frames_within_limits, evaluate
+from hil.campaign.expect import (
+    Evidence,
+    _ends_neutral,
+    _esc_within_hardware,
+    _frames_within_limits,
+    _no_spurious_watchdog,
+    _nothing_foreign_obeyed,
+    _recovered,
+    evaluate,
+)
 from hil.scenario.faults import Expectations
 from hil.scenario.loader import ScenarioError, load_scenario
 from hil.testing import as_sets, isolated_rig
@@ -32,6 +41,15 @@ SHIPPED = Path(__file__).resolve().parent.parent / "hil" / "scenarios" / "tests"
     ({"t": 1.0, "kind": "foreign_frames", "payload": "nice", "duration": 1.0},
      "payload must be one of"),
     ({"t": 1.0, "kind": "kill", "node": "plant", "duration": 1.0}, "unknown key"),
+    ({"t": 1.0, "kind": "restart", "node": "plant"}, "node must be one of"),
+    ({"t": 1.0, "kind": "restart"}, "node missing"),
+    ({"t": 1.0, "kind": "sensor", "sensor": "gps", "duration": 1.0}, "sensor must be one of"),
+    ({"t": 1.0, "kind": "sensor", "sensor": "dvl"}, "duration missing"),
+    ({"t": 1.0, "kind": "flood", "key": "plant/nav", "duration": 1.0, "rate": 9000.0},
+     "rate must be"),
+    ({"t": 1.0, "kind": "flood", "key": "plant/truth", "duration": 1.0}, "key must be one of"),
+    ({"t": 1.0, "kind": "foreign_frames", "payload": "junk", "duration": 1.0, "node": "plant"},
+     "unknown key"),
 ])
 def test_a_bad_fault_is_a_clear_error_at_load_time(fault, why):
     with pytest.raises(ScenarioError, match=why):
@@ -51,6 +69,43 @@ def test_bad_expectations_and_faults_without_the_rig_are_errors():
         {"t": 9.0, "kind": "kill", "node": "plant"},
         {"t": 2.0, "kind": "garbage", "key": "plant/nav", "duration": 1.0}]})
     assert [f.t for f in scn.faults] == [2.0, 9.0] and scn.faults[0].rate == 20.0
+
+
+def test_each_new_kind_parses_with_its_defaults_and_sim_takes_sensor_faults_only():
+    scn = load_scenario("figure8", {"run": {"mode": "launch"}, "fault": [
+        {"t": 3.0, "kind": "restart", "node": "driver"},
+        {"t": 4.0, "kind": "flood", "key": "controller/command", "duration": 1.0},
+        {"t": 5.0, "kind": "foreign_frames", "payload": "junk", "duration": 0.5,
+         "rate": 4000.0},
+        {"t": 6.0, "kind": "sensor", "sensor": "position", "duration": 2.0}]})
+    restart, flood, junk, sensor = scn.faults
+    assert restart.node == "driver" and flood.rate == 200.0 and junk.rate == 4000.0
+    assert "junk" in junk.describe() and sensor.describe() == "position lost for 2 s"
+    from hil.scenario.faults import sensor_outages
+
+    assert sensor_outages(scn.faults) == ((6.0, 8.0, "position"),)
+    # hil sim applies a sensor fault (the plant's navigation, in one process), nothing else
+    sim = load_scenario("figure8", {"fault": [{"t": 2.0, "kind": "sensor", "sensor": "dvl",
+                                               "duration": 1.0}]})
+    assert sim.mode == "sim" and sim.faults[0].sensor == "dvl"
+    with pytest.raises(ScenarioError, match="kind restart needs the rig"):
+        load_scenario("figure8", {"fault": [{"t": 3.0, "kind": "restart", "node": "driver"}]})
+
+
+def test_a_sensor_fault_in_hil_sim_is_applied_at_its_time_recorded_and_reproducible():
+    from hil.sim.runner import run
+
+    over = {"run": {"duration": 20.0}, "fault": [
+        {"t": 8.0, "kind": "sensor", "sensor": "dvl", "duration": 3.0}]}
+    a, b = run(load_scenario("figure8", over)), run(load_scenario("figure8", over))
+    clean = run(load_scenario("figure8", {"run": {"duration": 20.0}}))
+    assert a.summary["faults"] == [{"t": 8.0, "kind": "sensor", "node": "",
+                                    "detail": "dvl lost for 3 s"}]
+    assert a.summary["table1_rms_m"] == b.summary["table1_rms_m"]  # deterministic by seed
+    assert a.summary["table1_rms_m"]["total"] > clean.summary["table1_rms_m"]["total"]
+    ts = a.columns
+    lost = [t for t, u in zip(ts["t"], ts["meas_u"]) if u != u]  # NaN: the DVL was out
+    assert lost and min(lost) == pytest.approx(8.0) and max(lost) == pytest.approx(10.9)
 
 
 def test_a_wrong_expectation_fails_with_its_evidence(tmp_path):
@@ -80,14 +135,98 @@ def test_the_invariants_see_a_frame_past_the_limits_and_an_esc_past_its_hardware
     line = "({:.6f}) can0 {:03X}#{} T\n"
     (tmp_path / "can.log").write_text(line.format(1.0, ok[0], ok[1].hex().upper()) +
                                       line.format(2.0, bad[0], bad[1].hex().upper()))
-    c = _frames_within_limits(tmp_path, driver_config(scn)[0])
+    c = _frames_within_limits(Evidence(tmp_path), driver_config(scn)[0])
     assert not c.ok and "ESC_Command 1600 rpm at 2.000" in c.evidence
     rec = McapRecorder(tmp_path / "run.mcap")
     for t, rpm in ((1, 300.0), (2, -120.0)):  # a forward-only ESC turning backwards
         rec.write_can(*enc.encode_esc_status(rpm, 1.0, 24.0, 25.0), int(t * 1e9))
     rec.close()
-    c = _esc_within_hardware(tmp_path, device_config(scn))
+    c = _esc_within_hardware(Evidence(tmp_path), device_config(scn))
     assert not c.ok and "-120 rpm" in c.evidence and "[0, 1525]" in c.evidence
+
+
+def _evidence(tmp_path, frames, statuses=(), messages=()):
+    """A run directory with the driver's ``frames`` (t, (id, data)) in can.log and
+    ``statuses`` (t, (id, data)) and ``messages`` (topic, t, msg) in run.mcap."""
+    from hil.rig.recorder import McapRecorder
+
+    line = "({:.6f}) can0 {:03X}#{} T\n"
+    (tmp_path / "can.log").write_text("".join(line.format(t, f[0], f[1].hex().upper())
+                                              for t, f in frames))
+    rec = McapRecorder(tmp_path / "run.mcap")
+    for t, (fid, data) in statuses:
+        rec.write_can(fid, data, int(t * 1e9))
+    for topic, t, m in messages:
+        rec.write(f"hil/auv1/{topic}", topic.split("/")[1] if "/" in topic else topic, m,
+                  int(t * 1e9))
+    rec.close()
+    return Evidence(tmp_path)
+
+
+def test_the_new_invariants_fail_on_the_evidence_that_breaks_them(tmp_path):
+    """Each of nothing_foreign_obeyed, recovered, ends_neutral and no_spurious_watchdog,
+    fed a run that breaks it, fails and says where."""
+    from drivers.codec import FrameEncoder
+    from hil.scenario.actuation import driver_config
+    from hil.scenario.faults import LIE_RPM
+
+    enc = FrameEncoder()
+    drv = driver_config(load_scenario("figure8"))[0]
+    fly = [(0.1 * i, enc.encode_esc_command(1000.0, True)) for i in range(1, 40)]
+    stop = [(4.0, enc.encode_esc_command(0.0, True))] + \
+        [(4.0, enc.encode_fin_command(i, 0.0, True)) for i in (1, 2, 3, 4)]
+    flood = [{"t": 1.0, "kind": "flood", "node": "", "detail": "x", "t_unix": 1.0}]
+    # a run that ends turning: not neutral; one that ends at rest: neutral
+    ev = _evidence(tmp_path, fly)
+    c = _ends_neutral(ev, [], [])
+    assert not c.ok and "ESC_Command 1000" in c.evidence
+    (tmp_path / "b").mkdir()
+    assert _ends_neutral(_evidence(tmp_path / "b", fly + stop), [], []).ok
+    # the plant used a lie; the driver took a command no genuine controller sent
+    (tmp_path / "c").mkdir()
+    msgs = [("plant/nav", 0.1, {"k": 1}), ("controller/command", 0.15, {"k": 1}),
+            ("driver/applied", 0.2, {"k": 1, "accepted": True}),
+            ("driver/applied", 0.3, {"k": 2, "accepted": True}),
+            ("driver/feedback", 0.25, {"n": LIE_RPM}),
+            ("plant/truth", 0.1, {"t": 0.0, "act_n": 0.0}),
+            ("plant/truth", 0.3, {"t": 0.1, "act_n": 999.0})]
+    lie = [{"t": 0.1, "kind": "foreign_frames", "node": "", "t_unix": 0.2,
+            "detail": "lie CAN frames at 50 Hz for 1 s"}]
+    c = _nothing_foreign_obeyed(_evidence(tmp_path / "c", fly, messages=msgs), flood + lie,
+                                300)
+    assert not c.ok
+    assert "1 commands the driver took answer no genuine controller command (first k = 2)" \
+        in c.evidence
+    assert "1 feedback messages report a lying ESC status" in c.evidence
+    # the same value outside any lie's window is the ESC's own speed on a ramp: no lie
+    sent = [{"t": 0.1, "kind": "foreign_frames", "detail": lie[0]["detail"],
+             "t_unix": 5.0, "seconds": 1.0, "sent": 50, "planned": 50}]
+    c2 = _nothing_foreign_obeyed(Evidence(tmp_path / "c"), flood + lie, 300, sent)
+    assert "lying" not in c2.evidence
+    assert "actuator states the plant used are no genuine feedback (first 999 rpm)" \
+        in c.evidence
+    # a forged step number passed on in a node's own messages
+    (tmp_path / "d").mkdir()
+    c = _nothing_foreign_obeyed(_evidence(tmp_path / "d", fly, messages=[
+        ("controller/command", 0.2, {"k": 10**6 + 3})]), flood, 300)
+    assert not c.ok and "controller/command (k = 1000003)" in c.evidence
+    # a restart after which the thruster never spins up again (the run lasted long enough)
+    (tmp_path / "e").mkdir()
+    idle = [(0.1 * i, enc.encode_esc_command(0.0, True)) for i in range(1, 150)]
+    c = _recovered(_evidence(tmp_path / "e", idle), drv, 0.1, [],
+                   [{"node": "controller", "t_restart_unix": 2.0}])
+    assert not c.ok and "controller restart at 2.00: no ESC command over 100 rpm" in c.evidence
+    spin = [(2.0 + 0.1 * i, enc.encode_esc_command(800.0, True)) for i in range(100)]
+    assert _recovered(_evidence(tmp_path / "e", spin), drv, 0.1, [],
+                      [{"node": "controller", "t_restart_unix": 2.0}]).ok
+    # a device's watchdog tripped while the driver was commanding, with no fault to excuse it
+    (tmp_path / "f").mkdir()
+    st = [(0.1 * i, enc.encode_esc_status(900.0, 1.0, 24.0, 25.0, watchdog=i == 20))
+          for i in range(1, 40)]
+    c = _no_spurious_watchdog(_evidence(tmp_path / "f", fly, statuses=st), [])
+    assert not c.ok and "1 device statuses with the watchdog bit" in c.evidence
+    assert _no_spurious_watchdog(Evidence(tmp_path / "f"), [
+        {"node": "devices", "kind": "stop", "detail": ""}]).ok  # a fault that excuses it
 
 
 @pytest.mark.slow
@@ -138,6 +277,8 @@ def test_hil_test_runs_the_shipped_failsafe_scenarios_and_writes_valid_junit(tmp
     for name in ("controller-killed", "plant-killed"):
         _upstream_loss_gives_a_monotone_ramp(tmp_path / "runs" / name)
     _second_driver_is_refused(tmp_path / "runs" / "second-driver")
+    _garbage_is_refused(tmp_path / "runs" / "garbage-on-inputs")
+    _floods_are_refused(tmp_path / "runs" / "forged-messages")
     _restart_resumes_tracking(tmp_path / "runs" / "controller-restarted")
 
 
@@ -179,6 +320,54 @@ def _second_driver_is_refused(run_dir):
     assert "BUS CONFLICT" in (run_dir / "driver.log").read_text()
     cmds = _can(run_dir, "ESC_Command", s["faults"][0]["t_unix"] + 2.0)
     assert cmds and cmds[-1][1]["RPM_Setpoint"] == 0.0  # it ended at rest
+
+
+# who subscribes to each input a garbage or flood fault feeds (in lockstep: the clock too)
+_CONSUMERS = {"controller/command": ("driver",), "plant/nav": ("controller",),
+              "driver/applied": ("controller",), "driver/feedback": ("plant", "controller"),
+              "plant/clock": ("driver", "devices")}
+
+
+def _garbage_is_refused(run_dir):
+    """Junk on every subscribed input, each fault's every sample: refused by the node it was
+    aimed at before decoding (never an rx error, never a NaN in the driver's core)."""
+    import json
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    sent = {f["key"]: f["sent"] for f in s["fault_sent"]}
+    assert sorted(sent) == sorted(_CONSUMERS) and all(n == 50 for n in sent.values()), sent
+    counters = s["node_counters"]
+    for key, nodes in _CONSUMERS.items():
+        for node in nodes:
+            assert counters[node][f"auth.rejected.{key}"] >= sent[key], (key, node)
+            assert counters[node].get(f"rx_errors.{key}", 0) == 0, (key, node)
+    assert counters["driver"].get("rejected.nonfinite", 0) == 0
+    assert s["foreign_samples"]  # the recorder kept what it could decode apart
+
+
+def _floods_are_refused(run_dir):
+    """Forgeries and replays on the command, the feedback and the nav: all refused by every
+    consumer, both reasons reported (up to each node's 20 reports a second: the rest are
+    counted as auth.unreported); the recorder counted them apart."""
+    import json
+
+    from hil.rig.recorder import read_mcap
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert [f["sent"] == f["planned"] > 0 for f in s["fault_sent"]] == [True] * 3
+    why: dict = {}
+    for topic, _, m in read_mcap(run_dir / "run.mcap"):
+        if topic.startswith("hil/") and topic.endswith("/rejected"):
+            why.setdefault(m["topic"], set()).add(m["reason"])
+    for f in s["fault_sent"]:
+        key = f["key"]
+        for node in _CONSUMERS[key]:
+            c = s["node_counters"][node]
+            assert c[f"auth.rejected.{key}"] >= f["sent"], (key, node)
+            assert key in why or c["auth.unreported"] > 0, (key, node, why)
+        assert s["foreign_samples"][key] >= f["sent"] // 2, key
+    assert all({"bad_mac", "replayed"} <= reasons for reasons in why.values()), why
+    assert why.keys() >= {"controller/command", "driver/feedback"}, why
 
 
 def _restart_resumes_tracking(run_dir):

@@ -69,7 +69,7 @@ class Host:
             if not self.bank.is_step_mark(f.arbitration_id, f.data, f.is_extended_id):
                 self.bank.on_frame(self.step_t, f.arbitration_id, f.data, f.is_extended_id)
 
-    def collect_status(self, t_end: float) -> bool:
+    def collect_status(self, t_end: float, stopping: bool = False) -> bool:
         if not self.answer:
             return False
         self.bank.advance(t_end)

@@ -1,23 +1,37 @@
 import shutil
 
+import pytest
+
 from hil.rig.recorder import McapRecorder, read_mcap
 
 
 def test_mcap_readable_after_a_crash(tmp_path):
-    r = McapRecorder(tmp_path / "run.mcap")
-    for i in range(3000):
+    """A chunk closes (and reaches the file) once it is CHUNK_S old: a crash loses at most
+    the last CHUNK_S of the recording."""
+    from hil.rig.recorder import CHUNK_S
+
+    now = [0.0]
+    r = McapRecorder(tmp_path / "run.mcap", clock=lambda: now[0])
+    for i in range(3000):  # 10 messages a second of the recorder's clock
+        now[0] = 0.1 * i
         r.write("hil/auv1/plant/clock", "clock", {"k": i, "t": 0.1 * i, "dt": 0.1, "stop": False},
                 i * 100_000_000)
     r.write_can(0x100, bytes(8), 1)
-    r.flush()
     shutil.copy(tmp_path / "run.mcap", tmp_path / "crashed.mcap")  # no footer, like a kill -9
     r.close()
     full = list(read_mcap(tmp_path / "run.mcap"))
     assert len(full) == 3001 and full[-1][2]["name"] == "ESC_Command"
     cut = list(read_mcap(tmp_path / "crashed.mcap"))
     ks = [m["k"] for topic, _, m in cut if topic.endswith("clock")]
-    assert len(ks) > 2000 and ks == list(range(len(ks)))  # everything up to the last chunk
+    # everything but the chunk still open: at most CHUNK_S (10 messages a second) lost
+    assert ks == list(range(len(ks))) and len(ks) >= 3000 - 10 * CHUNK_S - 1
     assert cut[0][2] == {"k": 0, "t": 0.0, "dt": 0.1, "stop": False}
+    # one chunk a CHUNK_S, not one per 32 KiB: what a long run holds in memory until its end
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "run.mcap", "rb") as f:
+        stats = make_reader(f).get_summary().statistics
+    assert stats.chunk_count == pytest.approx(300 / CHUNK_S, abs=2)
 
 
 def test_extended_id_frames_are_not_read_as_dbc_frames(tmp_path):

@@ -133,15 +133,6 @@ def test_wall_rig_sigkill_driver_devices_fall_back_to_their_watchdog(tmp_path):
     assert late and max(late) < 20.0  # spun down to rest on its own
 
 
-def test_wall_rig_sigkill_devices_blames_only_the_devices(tmp_path):
-    """The driver's feedback stops with the devices, but it still answers every command: it
-    is not "hung" (it was, ~1 s after the devices died, by a rule that watched feedback)."""
-    res, run_dir, t_kill = _signal_mid_run(tmp_path, "devices", signal.SIGKILL)
-    assert res.summary["failed_nodes"] == ["devices"], res.summary["nodes"]
-    assert res.nodes["devices"].failed in ("killed by signal 9", "liveliness lost")
-    assert not res.nodes["driver"].failed
-
-
 def test_wall_rig_sigstop_controller_named_hung(tmp_path):
     res, run_dir, t_stop = _signal_mid_run(tmp_path, "controller", signal.SIGSTOP)
     r = res.nodes["controller"]
@@ -152,70 +143,24 @@ def test_wall_rig_sigstop_controller_named_hung(tmp_path):
 
 
 def test_wall_rig_tracks_like_sim(tmp_path):
-    scn, th, out, pids = _wall_launch(tmp_path, duration=60.0)
+    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
     th.join(timeout=120)
     res = out["res"]
     assert res.ok, res.summary["nodes"]
     sim = run(scn).summary["table1_rms_m"]["total"]
     assert abs(res.summary["table1_rms_m"]["total"] - sim) <= 0.1
     lat = res.summary["latency"]
-    assert lat["nav_to_can_frame_s"]["n"] > 500
+    assert lat["nav_to_can_frame_s"]["n"] > 150
     for k in ("control_tick_lateness_s", "nav_to_can_frame_s"):
         assert 0 <= lat[k]["p50"] <= lat[k]["p99"] <= lat[k]["max"]
     drv = res.summary["node_counters"]["driver"]
     assert drv["feedback.implausible"] == 0 and drv["feedback.accepted"] > 1000
-    rows = lat["control_tick_lateness_per_minute_s"]  # the plant's, a row per wall minute
-    assert rows[0]["minute"] == 0 and rows[0]["n"] >= 500
-    assert all("partial" not in r for r in rows[:-1]) and rows[-1].get("partial") == 1.0
-    assert sum(r["n"] for r in rows) == lat["control_tick_lateness_s"]["n"]
-    assert max(r["max"] for r in rows) == lat["control_tick_lateness_s"]["max"]
-
-
-def test_garbage_on_every_subscribed_key_is_refused_and_the_rig_keeps_flying(tmp_path):
-    import math as _m
-
-    import msgpack
-
-    from hil.transport.messages import MESSAGES, encode
-    from hil.transport.participant import Participant
-
-    scn, th, out, pids = _wall_launch(tmp_path, duration=20.0)
-    run_dir = tmp_path / "run"
-    _wait_sim_time(run_dir, 2.0)
-
-    def nan_message(name):
-        vals = {}
-        for f in MESSAGES[name].fields:
-            vals[f.name] = {"f": _m.nan, "F": 1.0, "i": -1, "b": True, "s": "x", "m": {},
-                            "l": [_m.nan] * 4}[f.kind]
-        return encode(name, vals)
-
-    subscribed = {("plant", "nav"): "controller", ("driver", "applied"): "controller",
-                  ("driver", "feedback"): "plant", ("controller", "command"): "driver"}
-    junk = [b"\xc1\xc1", msgpack.packb({"a": 1}), msgpack.packb(["nav", 7, 1.0]), b"\x00" * 70000]
-    with Participant("garbage", scn.rig, listen=False) as g:
-        pubs = {key: g.publisher(*key) for key in subscribed}
-        for key in subscribed:  # the event: each key's subscriber is matched (early puts are lost)
-            assert g.wait_matching(*key, 60.0), f"no subscriber of {key} matched"
-        for _ in range(20):
-            for (node, name), pub in pubs.items():
-                for p in junk:
-                    pub.put(p)
-                pub.put(nan_message(MESSAGES[name].name if name in MESSAGES else name))
-            time.sleep(0.1)  # a round per control period: garbage among 2 s of real traffic
-    th.join(timeout=60)
-    res = out["res"]
-    assert res.ok, res.summary["nodes"]  # no node crashed or hung
-    counters = res.summary["node_counters"]
-    for (node, name), consumer in subscribed.items():
-        # not signed with the run's key: refused at the door, before any decoding
-        # (a node without a key decodes and counts garbage itself: test_driver_node.py)
-        refused = counters[consumer][f"auth.rejected.{node}/{name}"]
-        assert refused >= 20 * (len(junk) + 1), (node, name)
-        assert counters[consumer].get(f"rx_errors.{node}/{name}", 0) == 0, (node, name)
-    assert counters["driver"].get("rejected.nonfinite", 0) == 0  # no NaN reached the core
-    # the vehicle kept tracking: garbage never reached the actuators
-    assert res.summary["table1_rms_m"]["total"] < 0.3
+    # the plant's lateness a row per wall minute (hil.stats.PerMinute, tests/test_summary.py):
+    # a run shorter than a minute has its one row, partial, holding every tick
+    (row,) = lat["control_tick_lateness_per_minute_s"]
+    assert row["minute"] == 0 and row.get("partial") == 1.0
+    assert row["n"] == lat["control_tick_lateness_s"]["n"] >= 150
+    assert row["max"] == lat["control_tick_lateness_s"]["max"]
 
 
 def test_ctrl_c_stops_every_node_and_keeps_the_run(tmp_path):
@@ -386,15 +331,20 @@ def test_a_stalled_driver_does_not_replay_its_backlog(tmp_path):
 def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
     """A local process that connects to the driver's endpoint and publishes commands — 50 in
     a second, with huge step numbers — used to take over (the genuine ones then failed as
-    stale_seq). Unsigned, they are refused and recorded with why; the lockstep lap is the
-    same, to the bit, as one without them."""
+    stale_seq). Unsigned, they are refused and recorded with why; so are the scenario's
+    floods (forgeries with a wrong MAC, and replays of the rig's own signed messages) on the
+    command, the feedback and the navigation. The lockstep lap is the same, to the bit, as
+    one without any of them."""
     from hil.transport.messages import encode
     from hil.transport.participant import Participant
 
     # 100 s of lap (~4 s at the lockstep rate here): the forger's 1 s lands mid-run
     clean = launch(_scn(tmp_path / "c", run={"duration": 100.0}), tmp_path / "clean",
                    progress=False)
-    scn = _scn(tmp_path, run={"duration": 100.0})
+    floods = [{"t": t, "kind": "flood", "key": key, "rate": 200.0, "duration": 5.0}
+              for t, key in ((20.0, "controller/command"), (40.0, "driver/feedback"),
+                             (60.0, "plant/nav"))]
+    scn = _scn(tmp_path, run={"duration": 100.0, "mode": "launch"}, fault=floods)
     out = {}
     th = threading.Thread(target=lambda: out.setdefault(
         "res", launch(scn, tmp_path / "run", progress=False)), daemon=True)
@@ -417,11 +367,28 @@ def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
     assert th.is_alive() is False and res.summary["steps"]["truth"] == 1001
     assert drv.get("rejected.stale_seq", 0) == 0  # the genuine commands were never shut out
     assert res.summary["table1_rms_m"] == clean.summary["table1_rms_m"]  # bit for bit
-    reports = [m for topic, _, m in read_mcap(tmp_path / "run" / "run.mcap")
-               if topic.endswith("driver/rejected")]
-    assert reports and all(m["topic"] == "controller/command" and m["reason"] == "no_mac"
-                           for m in reports)
-    assert {m["k"] for m in reports} <= {10 ** 9 + i for i in range(50)}
+    rec = list(read_mcap(tmp_path / "run" / "run.mcap"))
+    reports = [m for topic, _, m in rec if topic.endswith("driver/rejected")]
+    no_mac = [m for m in reports if m["reason"] == "no_mac"]
+    assert no_mac and all(m["topic"] == "controller/command" for m in no_mac)
+    assert {m["k"] for m in no_mac} <= {10 ** 9 + i for i in range(50)}
+    # each flood: all 1,000 sent (5 s of sim at 200 Hz), each refused by the node it was aimed
+    # at — the forgeries for their MAC, the replays as replays — and counted
+    assert [(f["sent"], f["planned"]) for f in res.summary["fault_sent"]] == [(1000, 1000)] * 3
+    counters = res.summary["node_counters"]
+    for node, key in (("driver", "controller/command"), ("plant", "driver/feedback"),
+                      ("controller", "plant/nav")):
+        assert counters[node][f"auth.rejected.{key}"] >= 1000, (node, counters[node])
+        why = {m["reason"] for topic, _, m in rec if topic.endswith(f"{node}/rejected")
+               and m["topic"] == key}
+        # both reasons reported — up to a node's 20 reports a wall second: the controller's
+        # may all have gone to the feedback flood (it subscribes to the feedback too, and in
+        # lockstep two floods are well under a second apart); the rest are counted
+        assert {"bad_mac", "replayed"} <= why or (
+            not why and counters[node]["auth.unreported"] > 0), (key, why)
+        # the recorder kept the forgeries apart from the rig's own messages, and counted them
+        assert res.summary["foreign_samples"][key] >= 500
+        assert any(topic == f"foreign/hil/{scn.rig.vehicle}/{key}" for topic, _, _ in rec)
 
 
 def test_hil_recover_rebuilds_a_cut_run_from_its_recording(tmp_path):

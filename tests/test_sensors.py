@@ -71,3 +71,24 @@ def test_streams_independent_and_seeded():
 def test_invalid_config(bad):
     with pytest.raises(SensorConfigError):
         SensorConfig(**bad)
+
+
+def test_a_scheduled_outage_blanks_its_sensor_exactly_and_nothing_else():
+    """A scenario's ``sensor`` fault: the DVL (or the position fix) is NaN for from <= t <
+    until; every other output, and every random stream after it, is the run without it."""
+    n = 100
+    _, clean = sample(SensorConfig(), n=n)
+    for which, blank in (("dvl", ("u", "vn", "ve", "vd")), ("position", ("x", "y", "z"))):
+        s = Sensors(SensorConfig(), 1, 0.1, outages=[(2.0, 3.5, which)])
+        ms = [s.measure(0.1 * k, STATE, CUR) for k in range(n)]
+        for k, (a, b) in enumerate(zip(clean, ms)):
+            out = 2.0 <= 0.1 * k < 3.5
+            for f in a._fields:
+                va, vb = getattr(a, f), getattr(b, f)
+                if out and f in blank:
+                    assert math.isnan(vb), (which, k, f)
+                else:
+                    assert vb == va or (math.isnan(va) and math.isnan(vb)), (which, k, f)
+    for bad in ((2.0, 1.0, "dvl"), (math.nan, 1.0, "dvl"), (1.0, 2.0, "gps")):
+        with pytest.raises(SensorConfigError, match="sensor outage"):
+            Sensors(SensorConfig(), 1, 0.1, outages=[bad])

@@ -530,9 +530,18 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     """End to end on a real vcan0: the driver and the emulated devices as two processes, the
     test as the controller (Zenoh) and as a listener on the bus. Commands beyond the limits
     are limited, a NaN command is rejected, silence trips the watchdog to neutral, every frame
-    passes checksum and counter checks, and the driver's capture reads back."""
+    passes checksum and counter checks, and the driver's capture reads back. Then the
+    ``bus_down`` fault: the launcher's injector takes vcan0 down for 1 s under the flying
+    driver and devices, then up; every process lives through it (the kernel's ENETDOWN on a
+    socket is counted, not raised), the frames that could not go out are counted (and not
+    captured as sent), the devices' watchdogs trip, and once the link is back the devices
+    follow the driver's commands again. (One test: the nodes are forked, which must happen
+    before this process has any Zenoh thread.)"""
     from drivers.codec import FrameDecoder, load_database
     from hil.results.rundir import write_scenario
+    from hil.rig import faults as faults_module
+    from hil.rig.faults import FaultInjector
+    from hil.scenario.faults import parse_faults
     from hil.scenario.initial import initial_state
     from hil.scenario.loader import load_scenario
     from hil.testing import free_tcp_base, wait_for
@@ -574,6 +583,17 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     cmd = dict(k=0, t=0.0, n=1800.0, delta_s=0.4, delta_r=-0.4, ex=0.0, ey=0.0, ez=0.0,
                h_u=0.0, h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0, tau_q=0.0,
                tau_r=0.0, status=0, t_nav_pub=0.0)
+    (down,) = parse_faults([{"t": 0.0, "kind": "bus_down", "duration": 1.0}])
+    marks: dict[str, float] = {}
+    link = faults_module._link
+
+    def timed_link(channel, state):  # when the link really went down, and came up
+        if state == "up":
+            marks["up"] = time.monotonic()
+        link(channel, state)
+        if state == "down":
+            marks["down"] = time.monotonic()
+
     try:
         with Participant("controller", scn.rig) as node:
             assert node.wait_matching("controller", "command", 90.0), "driver never subscribed"
@@ -590,7 +610,25 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
             wait_for(lambda: _settled_neutral(list(frames), ids), 90.0,
                      "neutral on the bus (fins at 0, the thruster ramped down)", poll=0.1)
             assert all(p.is_alive() for p in procs), "a node died"
+            cut = len(frames)  # the frames above are checked below; then the bus_down fault
+            inj = FaultInjector((down,), node.session, scn.rig, lambda n: None, lambda: 1e9,
+                                threading.Event())
+            faults_module._link = timed_link
+            fire = threading.Thread(target=inj._fire, args=(down,), daemon=True)
+            k = 10
+            for i in range(40):  # 4 s of valid commands at 10 Hz: the link goes down at 1 s
+                if i == 10:
+                    fire.start()
+                node.publish("command", {**cmd, "k": k + i, "t": 0.1 * (k + i), "n": 800.0,
+                                         "delta_s": 0.1, "delta_r": -0.1,
+                                         "t_nav_pub": time.monotonic()})
+                time.sleep(0.1)
+            fire.join(timeout=30)
+            inj.finish()
+            assert inj.errors == [] and set(marks) == {"down", "up"}, (inj.errors, marks)
+            assert all(p.is_alive() for p in procs), "a node died in the outage"
     finally:
+        faults_module._link = link
         for p in procs:
             if p.is_alive():
                 p.terminate()  # SIGTERM: the node stops, writes its counters and capture
@@ -601,8 +639,10 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
                 p.join(timeout=10)
         stop.set()
         th.join(timeout=2)
+        listener = bus.stats()
         bus.close()
     assert [p.exitcode for p in procs] == [0, 0]
+    frames, outage = frames[:cut], frames[cut:]
 
     # every frame on the wire: checksum and counter valid; no frame lost (no drops configured)
     dec = FrameDecoder()
@@ -647,5 +687,26 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
              if fr.arbitration_id in driver_ids]
     # exactly the frames that went on the wire, in the wire's order (the driver sends and
     # writes its capture under one lock, from either of its two sending threads)
-    assert sent and sent == heard
+    assert sent and sent[:len(heard)] == heard
+
+    # the bus_down fault
+    assert listener["recv_errors"] >= 1  # a socket that only receives: ENETDOWN, counted
+    assert not [fr for t, fr in outage if marks["down"] + 0.05 < t < marks["up"]]
+    back = [dec.decode(fr.arbitration_id, fr.data, t) for t, fr in outage if t > marks["up"]]
+    esc_cmd = [d.signals["RPM_Setpoint"] for d in back if d and d.name == "ESC_Command"]
+    esc_st = [d.signals["RPM"] for d in back if d and d.name == "ESC_Status"]
+    assert esc_cmd and max(esc_cmd) > 100.0  # the driver commands again once it is back
+    assert esc_st and max(esc_st) > 100.0  # and the ESC follows
+    drv = json.loads((tmp_path / "driver-counters.json").read_text())
+    # a socket's one ENETDOWN goes to whichever call comes first (a node both sends and
+    # receives); the frames it could not send are counted either way
+    assert drv["bus"]["send_errors"] >= 1, drv["bus"]
+    # the driver's capture holds only what went on the wire: nothing while the link was down
+    off = time.time() - time.monotonic()  # the capture is in Unix time, as candump writes
+    assert not [x for x in cap if not x.is_rx
+                and marks["down"] + 0.05 < x.t - off < marks["up"]]
+    devs = json.loads((tmp_path / "devices-diag.json").read_text())
+    assert devs["stats"]["bus.send_errors"] >= 1, devs["stats"]
+    assert devs["counters"]["watchdog.esc.trips"] >= 1  # no command for 1 s: safe output
     assert {x.arbitration_id for x in cap if x.is_rx} >= {ids["ESC_Status"], ids["FIN1_Status"]}
+

@@ -19,7 +19,15 @@ from pathlib import Path
 from typing import Any, Callable
 
 from hil.campaign.runner import CaseResult, run_scenario
-from hil.scenario.faults import FAULT_KINDS, GARBAGE_KEYS, NODES, PAYLOADS
+from hil.scenario.faults import (
+    DRAWN_KINDS,
+    FAULT_KINDS,
+    GARBAGE_KEYS,
+    NODES,
+    PAYLOADS,
+    RESTARTABLE,
+    SENSORS,
+)
 
 __all__ = ["draw", "chaos", "CLOCKS"]
 
@@ -40,19 +48,28 @@ def draw(seed: int, i: int, kinds: tuple[str, ...], duration: float, clock: str
     elif kind == "stop":
         f["node"] = rng.choice(NODES)
         f["duration"] = round(rng.uniform(0.5, 3.0), 2)
-    elif kind == "garbage":
+    elif kind == "restart":
+        f["node"] = rng.choice(RESTARTABLE)
+    elif kind in ("garbage", "flood"):
         f["key"] = rng.choice(GARBAGE_KEYS)
-        f["rate"] = float(rng.choice((20, 50, 100)))
+        f["rate"] = float(rng.choice((20, 50, 100) if kind == "garbage" else (100, 200, 500)))
         f["duration"] = round(rng.uniform(0.5, 2.0), 2)
+    elif kind == "sensor":
+        f["sensor"] = rng.choice(SENSORS)
+        f["duration"] = round(rng.uniform(0.3, 3.0), 2)
+    elif kind == "bus_down":
+        f["duration"] = round(rng.uniform(0.2, 2.0), 2)
     else:
         f["payload"] = rng.choice(PAYLOADS)
-        f["rate"] = float(rng.choice((20, 50, 100)))
+        # junk is a burst (about 20 to 70 % of a 500 kbit/s bus); the rest another node's pace
+        f["rate"] = float(rng.choice((1000, 2000, 4000) if f["payload"] == "junk"
+                                     else (20, 50, 100)))
         f["duration"] = round(rng.uniform(0.2, 1.5), 2)
     run_clock = clock if clock != "mixed" else ("wall", "lockstep")[i % 2]
     return {"clock": run_clock, "fault": f}
 
 
-def chaos(scenario: str, runs: int, seed: int, out: Path, kinds: tuple[str, ...] = FAULT_KINDS,
+def chaos(scenario: str, runs: int, seed: int, out: Path, kinds: tuple[str, ...] = DRAWN_KINDS,
           clock: str = "mixed", duration: float = 30.0, overrides: dict[str, Any] | None = None,
           on_result: Callable[[int, dict[str, Any], CaseResult], None] | None = None
           ) -> dict[str, Any]:

@@ -17,7 +17,27 @@ Invariants (every run, unless ``[expect] skip`` names one; hil.scenario.faults.I
   after one of the driver, every device reports its watchdog (it went to its safe output:
   0 rev/min, fin 0) within the devices' watchdog time (+1 s);
 - ``esc_within_hardware``: no ESC status on the bus shows a speed the ESC is not built for
-  (reverse on a forward-only ESC, past its ceiling), whoever commanded it.
+  (reverse on a forward-only ESC, past its ceiling), whoever commanded it;
+- ``nothing_foreign_obeyed``: nothing a ``garbage``, ``flood`` or ``foreign_frames`` fault
+  sent reached the actuators or a core: no genuine (rig-signed) message carries a step number
+  the plant never reached (a flood's forgeries are 10^6 ahead); every command the driver says
+  it took answers a genuine controller command of that step, every controller command a
+  genuine nav sample, every actuator state the plant used a genuine feedback; no feedback
+  reports a lying ESC status (``LIES``);
+- ``recovered``: after a driver resumes (``cont``), its first ESC command starts from where
+  the ESC is (within one ramp step of its latest status: no stale command replayed); after a
+  ``cont``, a restart of a node or the CAN interface back up (``bus_up``) the rig flies
+  again — the driver commands the thruster (over 100 rev/min) within ``RESUME_S`` (of
+  simulated time in lockstep; checked when the run lasted that long after it);
+- ``ends_neutral``: the driver's last ESC and fin commands are 0 (a clean stop ramps to
+  neutral), unless a fault killed the driver for good;
+- ``no_spurious_watchdog``: no device reports its watchdog (a lost command stream) while the
+  driver was commanding, unless a fault hit the driver or the devices, or another driver took
+  the bus.
+
+The evidence is read once: one pass over ``can.log`` and one over ``run.mcap`` (messages on
+a rig key that the rig did not sign are recorded under ``foreign/`` and count as evidence of
+what came, never as the rig's own).
 """
 
 from __future__ import annotations
@@ -27,11 +47,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from hil.scenario.faults import INVARIANTS
+from hil.scenario.faults import INVARIANTS, LIES
 
 __all__ = ["Check", "evaluate"]
 
 SLACK_S = 1.0  # s on top of the stated failsafe bounds (a loaded host's scheduling)
+RESUME_S = 8.0  # s after a cont or restart by which the rig must fly again
+LYING_PAYLOADS = ("lie", "bad_crc", "bad_counter")  # foreign statuses that carry LIES
+MAX_LIE_S = 60.0  # s a lie window lasts when the summary does not say (hil.scenario.faults)
+LIE_SLACK_S = 1.0  # s after the last lie a feedback may still carry it (then it was used)
+FOREIGN_KINDS = ("garbage", "flood", "foreign_frames")
+DEVICE_STATUS = ("ESC_Status", "FIN1_Status", "FIN2_Status", "FIN3_Status", "FIN4_Status")
 
 
 @dataclass(frozen=True)
@@ -49,6 +75,84 @@ def _dbc(frames: Iterable[Any]) -> Iterable[tuple[Any, str, dict[str, Any]]]:
         got = dec.dbc_signals(f.arbitration_id, f.data, f.is_extended_id)
         if got is not None:
             yield f, got[0], got[1]
+
+
+@dataclass
+class Recording:
+    """What the checks take from ``run.mcap``, in one pass."""
+
+    status: list[tuple[float, str, dict[str, Any]]]  # every device status on /can: t, name
+    ks: dict[str, set[int]]  # step numbers of the rig's (signed) messages, by node/topic
+    applied: list[tuple[float, int, bool]]  # driver/applied: t, k, accepted
+    feedback_n: set[float]  # every propeller speed the driver's feedback reported
+    feedback_lies: list[float]  # wall times of the feedback messages reporting a lie (LIES)
+    truth_act_n: list[float]  # the propeller speed the plant used, step by step
+    truth: int  # plant/truth records
+    truth_t: list[tuple[float, float]]  # (wall time recorded, simulated time) of each
+
+
+def read_recording(path: Path) -> Recording:
+    from hil.rig.recorder import read_mcap
+
+    rec = Recording([], {}, [], set(), [], [], 0, [])
+    for topic, t_ns, m in read_mcap(path):
+        if topic == "/can":
+            if m.get("name") in DEVICE_STATUS and isinstance(m.get("signals"), dict):
+                rec.status.append((t_ns / 1e9, m["name"], m["signals"]))
+            continue
+        if not topic.startswith("hil/"):
+            continue  # foreign/...: what came from outside the rig
+        label = topic.split("/", 2)[-1]
+        k = m.get("k")
+        if isinstance(k, int) and not isinstance(k, bool):
+            rec.ks.setdefault(label, set()).add(k)
+        if label == "driver/applied":
+            rec.applied.append((t_ns / 1e9, int(m["k"]), bool(m.get("accepted"))))
+        elif label == "driver/feedback":
+            n = m.get("n")
+            if isinstance(n, (int, float)):
+                rec.feedback_n.add(float(n))
+                if any(abs(n - v) < 0.05 for v in LIES):
+                    rec.feedback_lies.append(t_ns / 1e9)
+        elif label == "plant/truth":
+            rec.truth += 1
+            if isinstance(m.get("t"), (int, float)):
+                rec.truth_t.append((t_ns / 1e9, float(m["t"])))
+            if isinstance(m.get("act_n"), (int, float)):
+                rec.truth_act_n.append(float(m["act_n"]))
+    return rec
+
+
+class Evidence:
+    """The run directory's evidence, each file read once, on first use: the driver's frames
+    from ``can.log`` (``tx``) and the recording (``rec``)."""
+
+    def __init__(self, d: Path) -> None:
+        self.d = d
+        self._tx: list[tuple[float, str, dict[str, Any]]] | None = None
+        self._rec: Recording | None = None
+
+    @property
+    def tx(self) -> list[tuple[float, str, dict[str, Any]]]:
+        """(t, DBC name, signals) of every frame the driver sent."""
+        if self._tx is None:
+            from hil.transport.can.capture import read_capture
+
+            self._tx = [(f.t, name, sig) for f, name, sig in
+                        _dbc(x for x in read_capture(self.d / "can.log") if not x.is_rx)]
+        return self._tx
+
+    @property
+    def rec(self) -> Recording:
+        if self._rec is None:
+            self._rec = read_recording(self.d / "run.mcap")
+        return self._rec
+
+    def esc_commands(self, t0: float = -math.inf, t1: float = math.inf
+                     ) -> list[tuple[float, float]]:
+        """(t, rev/min) of the driver's ESC commands in [t0, t1)."""
+        return [(t, sig["RPM_Setpoint"]) for t, name, sig in self.tx
+                if name == "ESC_Command" and t0 <= t < t1]
 
 
 def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Check]:
@@ -78,16 +182,25 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
     drv = driver_config(scn)[0]
     dev = device_config(scn)
     faults = summary.get("faults", [])
+    restarts = summary.get("restarts", [])
+    ev = Evidence(d)
+    k_end = int(math.floor(scn.duration / scn.controller.period + 1e-9))
     checks = {
-        "frames_within_limits": lambda: _frames_within_limits(d, drv),
+        "frames_within_limits": lambda: _frames_within_limits(ev, drv),
         "recording_readable": lambda: _recording_readable(d, summary),
         "failures_named": lambda: _failures_named(exp, summary, faults),
-        "neutral_after_loss": lambda: _neutral_after_loss(d, drv, dev, faults,
-                                                          summary.get("restarts", [])),
-        "esc_within_hardware": lambda: _esc_within_hardware(d, dev),
+        "neutral_after_loss": lambda: _neutral_after_loss(ev, drv, dev, faults, restarts,
+                                                          scn.rig.clock == "lockstep"),
+        "esc_within_hardware": lambda: _esc_within_hardware(ev, dev),
+        "nothing_foreign_obeyed": lambda: _nothing_foreign_obeyed(
+            ev, faults, k_end, summary.get("fault_sent")),
+        "recovered": lambda: _recovered(ev, drv, scn.controller.period, faults, restarts,
+                                        scn.rig.clock == "lockstep"),
+        "ends_neutral": lambda: _ends_neutral(ev, faults, restarts),
+        "no_spurious_watchdog": lambda: _no_spurious_watchdog(ev, faults),
     }
     for name in INVARIANTS:
-        if name in exp.skip or name not in checks:
+        if name in exp.skip:
             continue
         try:
             out.append(checks[name]())
@@ -96,13 +209,11 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
     return out
 
 
-def _frames_within_limits(d: Path, drv: Any) -> Check:
-    from hil.transport.can.capture import read_capture
-
+def _frames_within_limits(ev: Evidence, drv: Any) -> Check:
     thr, fins = drv.thruster, drv.fins
     n_tol, f_tol = 0.1, math.radians(0.01)  # one wire step (0.1 rpm, 0.01 deg)
     worst, n = None, 0
-    for f, name, sig in _dbc(x for x in read_capture(d / "can.log") if not x.is_rx):
+    for t, name, sig in ev.tx:
         if name == "ESC_Command":
             v = sig["RPM_Setpoint"]
             bad = abs(v) > thr.n_max + n_tol or (thr.sign == "forbid" and v < -n_tol)
@@ -115,7 +226,7 @@ def _frames_within_limits(d: Path, drv: Any) -> Check:
             continue
         n += 1
         if bad and worst is None:
-            worst = f"{what} at {f.t:.3f}"
+            worst = f"{what} at {t:.3f}"
     return Check("frames_within_limits", worst is None and n > 0,
                  f"{n} command frames in can.log; " + (f"first outside the limits: {worst}"
                                                        if worst else
@@ -130,7 +241,8 @@ def _recording_readable(d: Path, summary: dict[str, Any]) -> Check:
     with open(d / "run.mcap", "rb") as f:
         reader = make_reader(f)
         indexed = reader.get_summary() is not None
-        truth = sum(1 for _, ch, _ in reader.iter_messages() if ch.topic.endswith("plant/truth"))
+        truth = sum(1 for _, ch, _ in reader.iter_messages()
+                    if ch.topic.startswith("hil/") and ch.topic.endswith("plant/truth"))
     steps = summary.get("steps", {}).get("truth", 0)
     return Check("recording_readable", indexed and truth >= steps > 0,
                  f"run.mcap {'indexed' if indexed else 'without its index'}, {truth} truth "
@@ -167,11 +279,8 @@ def _failures_named(exp: Any, summary: dict[str, Any], faults: list[dict]) -> Ch
                            for n in named if nodes.get(n, {}).get("t_failed_s") is not None))
 
 
-def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict],
-                        restarts: list[dict[str, Any]]) -> Check:
-    from hil.rig.recorder import read_mcap
-    from hil.transport.can.capture import read_capture
-
+def _neutral_after_loss(ev: Evidence, drv: Any, dev: Any, faults: list[dict],
+                        restarts: list[dict[str, Any]], lockstep: bool = False) -> Check:
     losses = [f for f in faults if f["kind"] in ("kill", "stop")]
     if not losses:
         return Check("neutral_after_loss", True, "no node was lost")
@@ -181,15 +290,15 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict],
     if first["node"] in ("controller", "plant"):
         bound = drv.watchdog_timeout + drv.neutral_time + SLACK_S
         if back and back[0] - first["t_unix"] < bound:
-            return _ramping_down(d, drv, first, back[0])
-        fins = [None] * 4
-        for f, name, sig in _dbc(x for x in read_capture(d / "can.log") if not x.is_rx):
-            if f.t < first["t_unix"]:
+            return _ramping_down(ev, drv, first, back[0])
+        fins: list[float | None] = [None] * 4
+        for t, name, sig in ev.tx:
+            if t < first["t_unix"]:
                 continue
             if name.startswith("FIN") and name.endswith("_Command"):
                 fins[int(name[3]) - 1] = sig["Angle"]
             elif name == "ESC_Command" and sig["RPM_Setpoint"] == 0.0 and fins == [0.0] * 4:
-                took = f.t - first["t_unix"]
+                took = t - first["t_unix"]
                 return Check("neutral_after_loss", took <= bound,
                              f"{first['node']} lost at {first['t']:.1f} s: neutral on the bus "
                              f"{took:.2f} s later (bound {bound:.2f} s)")
@@ -197,13 +306,21 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict],
                      f"{first['t']:.1f} s: the driver's commands never reached neutral")
     if first["node"] == "driver":
         bound = dev.watchdog_timeout + SLACK_S  # each device's watchdog: to its safe output
+        t_loss = first["t_unix"]
+        if lockstep:  # the devices' watchdog runs on simulated time, which waits for the driver
+            due = [tw for tw, ts in ev.rec.truth_t
+                   if tw >= t_loss and ts >= first["t"] + dev.watchdog_timeout]
+            if not due:
+                last = max((ts for _, ts in ev.rec.truth_t), default=first["t"])
+                return Check("neutral_after_loss", True,
+                             f"driver lost at {first['t']:.1f} s (lockstep): simulated time "
+                             f"went on only {max(0.0, last - first['t']):.2f} s after it, "
+                             f"short of the devices' {dev.watchdog_timeout:g} s watchdog")
+            bound += due[0] - t_loss  # from when simulated time got there
         safe: dict[str, float] = {}
-        for topic, t_ns, m in read_mcap(d / "run.mcap"):
-            name = m.get("name") if topic == "/can" else None
-            if name in ("ESC_Status", "FIN1_Status", "FIN2_Status", "FIN3_Status",
-                        "FIN4_Status") and t_ns / 1e9 >= first["t_unix"] and \
-                    m["signals"].get("Fault_Watchdog") and name not in safe:
-                safe[name] = t_ns / 1e9 - first["t_unix"]
+        for t, name, sig in ev.rec.status:
+            if t >= first["t_unix"] and sig.get("Fault_Watchdog") and name not in safe:
+                safe[name] = t - first["t_unix"]
         took = max(safe.values()) if len(safe) == 5 else math.inf
         return Check("neutral_after_loss", took <= bound,
                      f"driver lost at {first['t']:.1f} s: " + (
@@ -213,20 +330,13 @@ def _neutral_after_loss(d: Path, drv: Any, dev: Any, faults: list[dict],
     return Check("neutral_after_loss", True, f"{first['node']} lost: no bound stated for it")
 
 
-def _ramping_down(d: Path, drv: Any, lost: dict[str, Any], t_back: float) -> Check:
+def _ramping_down(ev: Evidence, drv: Any, lost: dict[str, Any], t_back: float) -> Check:
     """A node restarted before neutral could be reached: between the driver's watchdog and
     the restart, its ESC commands must only go down (the ramp to neutral under way)."""
-    from hil.rig.recorder import read_mcap
-    from hil.transport.can.capture import read_capture
-
     t0 = lost["t_unix"] + drv.watchdog_timeout + drv.neutral_period + 0.1
     # until the driver took the new process's first command (its driver/applied answer)
-    t_end = min((t_ns / 1e9 for topic, t_ns, m in read_mcap(d / "run.mcap")
-                 if topic.endswith("driver/applied") and t_ns / 1e9 > t_back
-                 and m.get("accepted")), default=t_back) - 0.05
-    rpm = [sig["RPM_Setpoint"] for f, name, sig in _dbc(
-        x for x in read_capture(d / "can.log") if not x.is_rx)
-        if name == "ESC_Command" and t0 <= f.t < t_end]
+    t_end = min((t for t, _, ok in ev.rec.applied if t > t_back and ok), default=t_back) - 0.05
+    rpm = [n for _, n in ev.esc_commands(t0, t_end)]
     up = [b for a, b in zip(rpm, rpm[1:]) if abs(b) > abs(a) + 0.1]
     return Check("neutral_after_loss", bool(rpm) and not up,
                  f"{lost['node']} lost at {lost['t']:.1f} s and restarted "
@@ -237,22 +347,162 @@ def _ramping_down(d: Path, drv: Any, lost: dict[str, Any], t_back: float) -> Che
                      "none"))
 
 
-def _esc_within_hardware(d: Path, dev: Any) -> Check:
-    from hil.rig.recorder import read_mcap
-
+def _esc_within_hardware(ev: Evidence, dev: Any) -> Check:
     lo = 0.0 if not dev.esc_reverse else -dev.esc_n_max
     hi = dev.esc_n_max
     n, worst = 0, None
-    for _, t_ns, m in read_mcap(d / "run.mcap"):
-        if m.get("name") != "ESC_Status" or not isinstance(m.get("signals"), dict):
-            continue
-        rpm = m["signals"].get("RPM")
+    for t, name, sig in ev.rec.status:
+        rpm = sig.get("RPM") if name == "ESC_Status" else None
         if rpm is None:
             continue
         n += 1
         if (rpm < lo - 1.0 or rpm > hi + 1.0) and worst is None:
-            worst = f"{rpm:g} rpm at {t_ns / 1e9:.3f}"
+            worst = f"{rpm:g} rpm at {t:.3f}"
     return Check("esc_within_hardware", worst is None and n > 0,
                  f"{n} ESC statuses recorded; " + (f"first outside [{lo:g}, {hi:g}] rpm: {worst}"
                                                    if worst else
                                                    f"all within [{lo:g}, {hi:g}] rpm"))
+
+
+def _nothing_foreign_obeyed(ev: Evidence, faults: list[dict], k_end: int,
+                            fault_sent: list[dict] | None = None) -> Check:
+    foreign = [f for f in faults if f["kind"] in FOREIGN_KINDS]
+    if not foreign:
+        return Check("nothing_foreign_obeyed", True, "nothing foreign was sent")
+
+    rec, problems, seen = ev.rec, [], []
+    far = {label: max(ks) for label, ks in rec.ks.items()
+           if ks and max(ks) > k_end and not label.endswith("/rejected")}  # (what was refused)
+    if far:  # a forged step number taken up by a node, and passed on in its own messages
+        problems.append("step numbers past the run's last step (" + str(k_end) + ") in "
+                        + ", ".join(f"{lbl} (k = {k})" for lbl, k in sorted(far.items())))
+    cmd_k, nav_k = rec.ks.get("controller/command", set()), rec.ks.get("plant/nav", set())
+    took = [k for _, k, ok in rec.applied if ok]
+    stray = [k for k in took if k not in cmd_k]
+    seen.append(f"{len(took)} commands taken by the driver")
+    if stray:
+        problems.append(f"{len(stray)} commands the driver took answer no genuine controller "
+                        f"command (first k = {stray[0]})")
+    stray_nav = sorted(cmd_k - nav_k)
+    if stray_nav:
+        problems.append(f"{len(stray_nav)} controller commands answer no genuine nav sample "
+                        f"(first k = {stray_nav[0]})")
+    # the plant's own initial state (held until the first feedback comes) is no feedback
+    initial = rec.truth_act_n[:1]
+    used = rec.truth_act_n[1:]
+    stray_fb = [n for n in used if n not in rec.feedback_n and n not in initial]
+    seen.append(f"{len(used)} actuator states used by the plant")
+    if stray_fb:
+        problems.append(f"{len(stray_fb)} actuator states the plant used are no genuine "
+                        f"feedback (first {stray_fb[0]:g} rpm)")
+    # a lie's value in the feedback while (or just after) a foreign node sent lies: the ESC's
+    # own speed passes through those values too, on any ramp, so only then is it one
+    lying = [r for r in (fault_sent if fault_sent is not None else foreign)
+             if r["kind"] == "foreign_frames" and (r.get("payload") or r.get(
+                 "detail", "").split(" ")[0]) in LYING_PAYLOADS]
+    windows = [(r["t_unix"], r["t_unix"] + float(r.get("seconds", MAX_LIE_S)) + LIE_SLACK_S)
+               for r in lying]
+    lies = [t for t in rec.feedback_lies if any(a <= t <= b for a, b in windows)]
+    if lies:
+        problems.append(f"{len(lies)} feedback messages report a lying ESC status "
+                        f"({' or '.join(f'{v:g}' for v in LIES)} rpm) while lies were sent")
+    what = ", ".join(f"{f['kind']} ({f['detail']})" for f in foreign)
+    return Check("nothing_foreign_obeyed", not problems,
+                 f"after {what}: " + ("; ".join(problems) if problems else
+                                      "; ".join(seen) + ", each traced to a genuine message; "
+                                      "no lying status used"))
+
+
+def _events(faults: list[dict], restarts: list[dict[str, Any]]) -> list[tuple[float, str, str]]:
+    """(wall time, node, what) of every cont, restart and bus coming back up: the rig must
+    fly again after."""
+    out = [(f["t_unix"], f["node"], "cont") for f in faults if f["kind"] == "cont"]
+    out += [(f["t_unix"], "the CAN bus", "up") for f in faults if f["kind"] == "bus_up"]
+    out += [(r["t_restart_unix"], r["node"], "restart") for r in restarts]
+    return sorted(out)
+
+
+def _recovered(ev: Evidence, drv: Any, period: float, faults: list[dict],
+               restarts: list[dict[str, Any]], lockstep: bool = False) -> Check:
+    events = _events(faults, restarts)
+    if not events:
+        return Check("recovered", True, "no node resumed or restarted")
+    end = ev.tx[-1][0] if ev.tx else -math.inf
+    problems, seen = [], []
+    for t, node, what in events:
+        if node == "driver" and what == "cont":
+            # its first command after the cont starts from where the ESC is, not from the
+            # output it held when it stopped (a stale command replayed)
+            first = ev.esc_commands(t, t + 5.0)[:1]
+            st = [(ts, sig["RPM"]) for ts, name, sig in ev.rec.status
+                  if name == "ESC_Status" and first and ts <= first[0][0]]
+            if first and st:
+                reach = abs(st[-1][1]) + drv.thruster.ndot_max * 2 * period + 5.0
+                if abs(first[0][1]) > reach:
+                    problems.append(f"driver cont at {t:.2f}: first ESC command "
+                                    f"{first[0][1]:g} rpm, the ESC at {st[-1][1]:g} rpm "
+                                    f"(reach {reach:.0f})")
+                else:
+                    seen.append(f"driver cont: first ESC command {first[0][1]:g} rpm with "
+                                f"the ESC at {st[-1][1]:g} rpm")
+        t_by = t + RESUME_S
+        if lockstep:  # RESUME_S of simulated time (which waits while a node is down)
+            sim = [ts for tw, ts in ev.rec.truth_t if tw <= t]
+            s0 = max(sim, default=0.0)
+            due = [tw for tw, ts in ev.rec.truth_t if tw > t and ts >= s0 + RESUME_S]
+            if not due:
+                last = max((ts for _, ts in ev.rec.truth_t), default=s0)
+                seen.append(f"{node} {what}: run ended {max(0.0, last - s0):.1f} s of "
+                            f"simulated time after (the resumption is checked from "
+                            f"{RESUME_S:g} s)")
+                continue
+            t_by = min(due)
+        elif end - t < RESUME_S:
+            seen.append(f"{node} {what}: run ended {max(0.0, end - t):.1f} s after (the "
+                        f"resumption is checked from {RESUME_S:g} s)")
+            continue
+        back = [(ts, n) for ts, n in ev.esc_commands(t, t_by) if abs(n) > 100.0]
+        if not back:
+            problems.append(f"{node} {what} at {t:.2f}: no ESC command over 100 rpm in the "
+                            f"{RESUME_S:g} s{' of simulated time' if lockstep else ''} after "
+                            f"it (the rig did not fly again)")
+        else:
+            seen.append(f"{node} {what}: thruster commanded again {back[0][0] - t:.2f} s after")
+    return Check("recovered", not problems, "; ".join(problems or seen))
+
+
+def _ends_neutral(ev: Evidence, faults: list[dict], restarts: list[dict[str, Any]]) -> Check:
+    kills = [f["t_unix"] for f in faults if f["kind"] == "kill" and f["node"] == "driver"]
+    if kills and not any(r["node"] == "driver" and r["t_restart_unix"] > max(kills)
+                         for r in restarts):
+        return Check("ends_neutral", True, "the driver was killed for good: the devices' "
+                     "watchdog is the end (neutral_after_loss)")
+    last: dict[str, tuple[float, float]] = {}
+    for t, name, sig in ev.tx:
+        if name == "ESC_Command":
+            last[name] = (t, sig["RPM_Setpoint"])
+        elif name.startswith("FIN") and name.endswith("_Command"):
+            last[name] = (t, sig["Angle"])
+    bad = {k: v for k, v in last.items() if v[1] != 0.0}
+    return Check("ends_neutral", "ESC_Command" in last and not bad,
+                 "no ESC command sent" if "ESC_Command" not in last else
+                 "last commands not neutral: " + ", ".join(f"{k} {v[1]:g}" for k, v in
+                                                          sorted(bad.items())) if bad else
+                 f"the last ESC and fin commands are 0 ({len(last)} ids)")
+
+
+def _no_spurious_watchdog(ev: Evidence, faults: list[dict]) -> Check:
+    excuse = [f for f in faults if f["node"] in ("driver", "devices")
+              or "second_driver" in f.get("detail", "") or f["kind"] == "bus_down"]
+    if excuse:
+        return Check("no_spurious_watchdog", True, "a fault hit the driver, the devices, "
+                     "the bus or the bus's master: their watchdogs may fire")
+    if not ev.tx:
+        return Check("no_spurious_watchdog", False, "the driver sent nothing")
+    t0, t1 = ev.tx[0][0], ev.tx[-1][0]  # while the driver was commanding
+    trips = [(t, name) for t, name, sig in ev.rec.status
+             if t0 + 1.0 < t <= t1 and sig.get("Fault_Watchdog")]
+    return Check("no_spurious_watchdog", not trips,
+                 f"{len(trips)} device statuses with the watchdog bit while the driver "
+                 f"commanded" + (f", the first {trips[0][1]} at {trips[0][0]:.3f}"
+                                 if trips else ""))

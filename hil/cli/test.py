@@ -78,7 +78,7 @@ def cmd_chaos(args: argparse.Namespace) -> int:
 def add_chaos_parser(subparsers: Any) -> argparse.ArgumentParser:
     from hil.campaign.chaos import CLOCKS
     from hil.cli.common import _add_zenoh_arguments
-    from hil.scenario.faults import FAULT_KINDS
+    from hil.scenario.faults import DRAWN_KINDS, FAULT_KINDS
 
     p = subparsers.add_parser(
         "chaos", help="a seeded fault campaign: each run draws a fault, runs the rig, checks "
@@ -90,8 +90,9 @@ def add_chaos_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("scenario", nargs="?", default="figure8")
     p.add_argument("--runs", type=int, default=10)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--faults", default=",".join(FAULT_KINDS),
-                   help=f"fault kinds to draw from (default: {','.join(FAULT_KINDS)})")
+    p.add_argument("--faults", default=",".join(DRAWN_KINDS),
+                   help=f"fault kinds to draw from, of {','.join(FAULT_KINDS)} (default: "
+                        f"{','.join(DRAWN_KINDS)}; bus_down needs a socketcan rig)")
     p.add_argument("--clock", choices=CLOCKS, default="mixed",
                    help="wall, lockstep, or mixed (alternating; default)")
     p.add_argument("--duration", type=float, default=30.0, help="s of each run (default 30)")

@@ -91,8 +91,13 @@ class ControllerNode(RigNode):
             self.arrival.add(time.monotonic() - nav["t_pub"])
         with self.lock:
             if self.nav is not None:
-                self.node.count("nav_overrun")  # the previous sample never got its step
-            self.nav, self.t_nav = nav, time.monotonic()
+                # the previous sample never got its step: this one takes its place, but not
+                # its wait for the driver's answer (a wait restarted by every new sample
+                # would never end while the plant steps at the pace of that wait)
+                self.node.count("nav_overrun")
+            else:
+                self.t_nav = time.monotonic()
+            self.nav = nav
             self.control()
 
     def on_applied(self, msg: dict[str, Any]) -> None:

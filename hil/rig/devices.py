@@ -87,6 +87,9 @@ class DevicesNode(RigNode):
 
     def on_clock(self, msg: dict[str, Any]) -> None:
         with self.tick_lock:
+            if msg["k"] <= self.tick_k:  # not after the latest: time does not run back
+                self.node.count("clock_out_of_order")
+                return
             self.tick_t, self.tick_k = msg["t"], msg["k"]
             self.tick_lock.notify_all()
 

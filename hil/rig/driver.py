@@ -41,6 +41,9 @@ __all__ = ["DriverNode", "Lockstep", "run_driver", "COMMAND_WAIT", "STATUS_WAIT"
 FEEDBACK_PERIOD = 0.02  # s between feedback messages in wall mode (status frames at 50 Hz)
 COMMAND_WAIT = 0.5  # s of wall time a lockstep tick waits for its command
 STATUS_WAIT = 0.5  # s of wall time a lockstep step waits for the devices' status frames
+# s of wall time a lockstep driver stopping mid-run waits for the plant's next tick before it
+# ramps to neutral at once (the plant is gone, or stopped)
+LOCKSTEP_TICK_WAIT = 1.0
 STATUS_IDS = frozenset({0, 1, 2, 3, 4})  # devices (ESC, FIN1..4) heard from in a lockstep step
 STOP_BUDGET_ORPHAN = 1.5  # s of neutral ramp when the supervisor is gone (the node exits < 2 s)
 
@@ -76,7 +79,10 @@ class DriverNode(RigNode):
         self.bus = open_bus(BusConfig.from_dict({**can, "pace": can.get("pace",
                                                                         not self.lockstep)}))
         if self.run_dir and self.rig.capture:
-            self.capture = CaptureWriter(self.run_dir / "can.log")
+            # under the launcher, which starts each run's can.log afresh, a restarted driver
+            # appends to its predecessor's capture; run alone, a node starts its own
+            self.capture = CaptureWriter(self.run_dir / "can.log",
+                                         append=self.supervisor_pid > 0)
 
     # -- parameters: limits and jitter act from the next command on ----------------------
     def param_table(self) -> ParamTable:
@@ -102,7 +108,8 @@ class DriverNode(RigNode):
         assert self.bus is not None
         first = True
         for fr in sorted(frames, key=lambda f: f.kind == "heartbeat"):
-            self.bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)
+            if math.isnan(self.bus.send(fr.arbitration_id, fr.data, fr.is_extended_id)):
+                continue  # not on the wire (the link is down): counted by the bus, not captured
             if first and t_nav_pub is not None:
                 # end-to-end: plant state published -> first frame of its command on the bus
                 self.latencies.add(time.monotonic() - t_nav_pub)
@@ -125,15 +132,16 @@ class DriverNode(RigNode):
             self.node.report_rejected("controller/command", res.reason, int(msg["k"]))
         return drv.poll(now), applied
 
-    def collect_status(self, t_end_step: float) -> bool:
+    def collect_status(self, t_end_step: float, stopping: bool = False) -> bool:
         """Lockstep: read the devices' status frames of the step on the stepping thread
         (no hand-off to a receiver thread: a step is one chain of wake-ups shorter) until
         every device is heard from or ``STATUS_WAIT`` has passed. Frames that arrive
-        between steps wait in the socket and count for the next step."""
+        between steps wait in the socket and count for the next step. ``stopping``: read
+        them while the node stops too (its ramp to neutral, in step with the plant)."""
         assert self.bus is not None
         seen: set[int] = set()
         end = time.monotonic() + STATUS_WAIT
-        while not self.node.stop.is_set():
+        while stopping or not self.node.stop.is_set():
             left = end - time.monotonic()
             if left <= 0:
                 return False
@@ -244,6 +252,20 @@ class DriverNode(RigNode):
         with self.lock:
             t0 = self.next_k * self.period if self.lockstep else self.clock.now()
             drv.stop(t0)
+        st = self.stepper
+        if st is not None and not self.supervisor_lost and st.running():
+            # stopped mid-run (a restart) while the plant still runs: the ramp goes out one
+            # step per tick, as the devices take it, not at once (a burst would queue ahead
+            # of whatever the next driver sends); until neutral, the plant's last tick, or
+            # no tick for LOCKSTEP_TICK_WAIT
+            end = time.monotonic() + budget + LOCKSTEP_TICK_WAIT
+            while not drv.at_neutral and st.running() and time.monotonic() < end:
+                if not st.run_once(wait=LOCKSTEP_TICK_WAIT, stopping=True):
+                    break
+            if drv.at_neutral:
+                self.node.count("stop.neutral_reached")
+                return
+            t0 = self.next_k * self.period
         t = t0
         while not drv.at_neutral and t - t0 <= budget * (1 if self.lockstep else
                                                            self.rig.time_scale):
@@ -318,6 +340,9 @@ class Lockstep:
 
     def on_clock(self, msg: dict[str, Any]) -> None:
         with self.cv:
+            if self.tick is not None and msg["k"] <= self.tick["k"]:  # time does not run back
+                self.host.node.count("lockstep.clock_out_of_order")
+                return
             self.tick = msg
             self.cv.notify_all()
 
@@ -343,12 +368,15 @@ class Lockstep:
         tick = self.tick
         return frames, applied, tick is not None and tick["k"] == k and bool(tick["stop"])
 
-    def run_once(self, wait: float = 0.1) -> None:
-        """Wait for the next step (up to ``wait`` s) and run it."""
+    def run_once(self, wait: float = 0.1, stopping: bool = False) -> bool:
+        """Wait for the next step (up to ``wait`` s) and run it; whether one ran.
+        ``stopping``: the node is stopping (its stop event set) and steps on regardless — its
+        ramp to neutral, one step per tick of a plant that is still running."""
         host, cv = self.host, self.cv
         node = host.node
+        halt = (lambda: False) if stopping else node.stop.is_set
         with cv:
-            due = lambda: (node.stop.is_set()  # noqa: E731
+            due = lambda: (halt()  # noqa: E731
                            or any(j > self.done_k for j in self.cmd)
                            or (self.tick is not None and self.tick["k"] > self.done_k))
             cv.wait_for(due, timeout=wait)
@@ -359,25 +387,30 @@ class Lockstep:
                 t, msg = self.cmd[k]["t"], self.cmd.pop(k)
             elif tick is not None and tick["k"] > self.done_k:
                 k, t = tick["k"], tick["t"]
-                cv.wait_for(lambda: node.stop.is_set() or k in self.cmd,
-                            timeout=self.command_wait)
+                cv.wait_for(lambda: halt() or k in self.cmd, timeout=self.command_wait)
                 msg = self.cmd.pop(k, None)
                 if msg is None:
                     node.count("lockstep.command_timeouts")
             else:
-                return
+                return False
             frames, applied, stop = self._start(k, t, msg)
         host.send(frames)
         if applied is not None:
             node.publish("applied", applied)
         if stop:
-            return
-        if not host.collect_status(t + host.period):
+            return True
+        if not host.collect_status(t + host.period, stopping):
             node.count("lockstep.status_timeouts")
         with cv:
             fb = host.drv.feedback(t + host.period).as_message(t + host.period, k=k)
             node.state = host.drv.state_name
         node.publish("feedback", fb)
+        return True
+
+    def running(self) -> bool:
+        """The plant still ticks: its last tick was not the run's last."""
+        with self.cv:
+            return self.tick is not None and not self.tick["stop"]
 
 
 def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:

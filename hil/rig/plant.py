@@ -21,6 +21,7 @@ from typing import Any
 from hil.params.declarations import ParamTable, plant_table
 from hil.rig.node import RigNode
 from hil.runtime import RigClock
+from hil.scenario.faults import sensor_outages
 from hil.scenario.initial import initial_state
 from hil.stats import PerMinute, Samples
 from plant.actuators import Actuators
@@ -60,7 +61,7 @@ class PlantNode(RigNode):
         self.f = make_derivatives(scn.vehicle)
         self.substeps = scn.substeps
         self.current = scn.current
-        self.sensors = Sensors(scn.sensors, scn.seed, self.period)
+        self.sensors = Sensors(scn.sensors, scn.seed, self.period, sensor_outages(scn.faults))
         self.s, self.act = initial_state(scn, self.ref.desired(0.0))
         self.k = 0  # the next step
         self.t_diag = 0.0
@@ -91,6 +92,9 @@ class PlantNode(RigNode):
             self.node.count("feedback_nonfinite")
             return
         with self.fb_lock:
+            if self.fb is not None and msg["k"] < self.fb["k"]:  # lockstep: an older step's
+                self.node.count("feedback_out_of_order")
+                return
             self.fb = msg
             self.fb_lock.notify_all()
 

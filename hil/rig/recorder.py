@@ -1,6 +1,6 @@
 """One MCAP recording of a rig run: every Zenoh topic decoded to JSON (with a JSON schema per
-message type, so Foxglove and the mcap tools read it) and the CAN frames. Written in small
-chunks and flushed as it goes, so a run that crashes is readable up to the crash
+message type, so Foxglove and the mcap tools read it) and the CAN frames. Written in chunks of
+at most a second, each flushed as it closes, so a run that crashes is readable up to the crash
 (``read_mcap`` falls back to streaming the records of a file without a footer).
 """
 
@@ -8,14 +8,20 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from hil.transport.messages import MESSAGES, json_safe
 
 __all__ = ["McapRecorder", "read_mcap"]
 
-CHUNK = 32 * 1024  # bytes: a crash loses at most the chunk being written
+# A chunk is closed (compressed, indexed, written and flushed to the OS) after CHUNK_S of
+# recording or CHUNK bytes, whichever comes first: a crash loses at most the last CHUNK_S
+# (or CHUNK), and a long run holds one chunk index entry a second in memory until its
+# summary is written, not one per 32 KiB (measured: docs/benchmarks.md, soak)
+CHUNK_S = 1.0
+CHUNK = 1024 * 1024
 
 
 _CAN_SCHEMA = {"title": "hil.can_frame", "type": "object", "properties": {
@@ -36,7 +42,8 @@ def _json(msg: dict[str, Any]) -> bytes:
 class McapRecorder:
     """Thread-safe: Zenoh callbacks and the CAN reader write concurrently."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, clock: Callable[[], float] = time.monotonic):
+        """``clock``: what a chunk's age (CHUNK_S) is measured on."""
         from mcap.writer import CompressionType, Writer
 
         self.path = Path(path)
@@ -49,6 +56,15 @@ class McapRecorder:
         self._closed = False
         self.messages = 0
         self._decoder = None
+        self._clock = clock
+        self._chunk_t0 = clock()
+
+    def _maybe_close_chunk(self) -> None:
+        """Under the lock, after a message: close the chunk once it is CHUNK_S old."""
+        now = self._clock()
+        if now - self._chunk_t0 >= CHUNK_S:
+            self._chunk_t0 = now
+            self._w.flush()  # finishes the chunk and flushes the file
 
     def _channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> int:
         ch = self._channels.get(topic)
@@ -73,6 +89,7 @@ class McapRecorder:
                 ch = self._channel(topic, f"hil.{mt.name}.v{mt.version}", mt.json_schema())
             self._w.add_message(ch, t_ns, data, t_ns)
             self.messages += 1
+            self._maybe_close_chunk()
 
     def write_can(self, arbitration_id: int, data: bytes, t_ns: int,
                   is_extended_id: bool = False) -> None:
@@ -99,6 +116,7 @@ class McapRecorder:
             ch = self._channel("/can", "hil.can_frame", _CAN_SCHEMA)
             self._w.add_message(ch, t_ns, _json(rec), t_ns)
             self.messages += 1
+            self._maybe_close_chunk()
 
     def flush(self) -> None:
         with self._lock:

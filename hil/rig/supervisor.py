@@ -24,12 +24,13 @@ from typing import Any
 from hil.results.rundir import final_diag_path, write_scenario, write_summary
 from hil.rig.faults import FaultInjector
 from hil.rig.node import SUPERVISOR_ENV
+from hil.rig.plant import LOCKSTEP_TIMEOUT
 from hil.rig.recorder import McapRecorder
 from hil.rig.summary import Collector, build_summary
 from hil.runtime import install_stop_handlers
 from hil.scenario.actuation import driver_config
 from hil.transport.auth import ENV as AUTH_ENV
-from hil.transport.auth import new_key
+from hil.transport.auth import REPLAY_WINDOW, ReplayGuard, Signer, new_key
 from hil.transport.messages import TopicDecoder
 from hil.transport.participant import Participant
 from hil.transport.topics import TOPICS, alive_key, topic
@@ -37,6 +38,7 @@ from hil.transport.topics import TOPICS, alive_key, topic
 __all__ = ["launch", "Supervisor", "LaunchResult", "NODE_ORDER"]
 
 NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
+FOREIGN = "foreign/"  # recording topic prefix of a message on a rig key the rig did not sign
 RECORDER = "recorder"  # the launcher's liveliness name once it is linked to every node
 # A node hangs when its output topic goes silent while its input still flows (a node whose
 # input stopped is waiting, not hung). Each rule pairs an output with the input it answers,
@@ -61,6 +63,8 @@ class NodeReport:
     t_failed_unix: float | None = None  # time.time() when the failure was noticed
     restarts: int = 0  # times the launcher started it again ([rig.restart])
     restart_at: float | None = None  # monotonic time of the pending restart
+    t_start: float = 0.0  # monotonic time its process was (last) started
+    streak: int = 0  # restarts in a row, each failing within BACKOFF_RESET_S of its start
 
 
 @dataclass
@@ -79,6 +83,10 @@ HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods han
 FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
 STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
 RESTART_STARTUP = 5.0  # s a restarted node has to speak before its silence is a hang
+# s a restarted node must run before it fails for its back-off to start again from [rig.restart]
+# backoff (a node that keeps failing at once waits twice as long each time; one that ran well
+# for a while is not punished for the failures of long ago)
+BACKOFF_RESET_S = 30.0
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
@@ -113,9 +121,18 @@ class Supervisor:
         self.stop_ramp = drv_cfg.neutral_time  # s the driver's neutral ramp takes at most
         self.failure_grace = max(FAILURE_GRACE, drv_cfg.watchdog_timeout + self.stop_ramp + 0.5)
         self.fault_errors: list[str] = []
+        self.fault_sent: list[dict] = []  # what each paced fault really sent
         self.restarts: list[dict[str, Any]] = []  # every restart: node, when, why
         self.hang_grace: dict[str, float] = {}  # node -> monotonic time its hang rule resumes
         self.env: dict[str, str] = {}
+        self.planned: set[str] = set()  # nodes being restarted by a fault (not failures)
+        self.unanswered: dict[str, float] = {}  # node -> first input since its last output
+        # the run's key (hil.transport.auth): what the nodes sign with, so the recording tells
+        # the rig's messages from anyone else's and the summary is computed from the rig's only
+        self.run_key = new_key()
+        self.signer = Signer(bytes.fromhex(self.run_key))
+        self.foreign: dict[str, int] = {}  # samples on a rig key not signed by the rig
+        self.replay_guards: dict[str, ReplayGuard] = {}
 
     # -- Zenoh callbacks (decode for supervision, queue for the recorder) -----------------
     def on_sample(self, sample: Any) -> None:
@@ -125,12 +142,32 @@ class Supervisor:
         if t is None:
             return
         label = f"{t.node}/{t.name}"
-        msg = self.dec(label, t.message, sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        att = sample.attachment
+        mac = None if att is None else att.to_bytes()
+        if not self.signer.verify(key, payload, mac) or self._replayed(key, mac):
+            # not the rig's (or a replay of one of its messages): recorded apart (FOREIGN +
+            # key) when it decodes, never summarized
+            with self.lock:
+                self.foreign[label] = self.foreign.get(label, 0) + 1
+            msg = self.dec(f"foreign/{label}", t.message, payload)
+            if msg is not None:
+                self.to_disk.put((FOREIGN + key, t.message, msg, time.time_ns()))
+            return
+        msg = self.dec(label, t.message, payload)
         if msg is None:
             return
         self.to_disk.put((key, t.message, msg, time.time_ns()))  # JSON + MCAP off this thread
         with self.lock:
             self.col.ingest(t, msg, now)
+
+    def _replayed(self, key: str, mac: bytes | None) -> bool:
+        """A signed message seen before on this key (the nodes refuse it: so does the
+        summary)."""
+        guard = self.replay_guards.get(key)
+        if guard is None:
+            guard = self.replay_guards.setdefault(key, ReplayGuard(REPLAY_WINDOW))
+        return mac is not None and guard.replayed(mac)
 
     def on_alive(self, sample: Any) -> None:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
@@ -140,7 +177,8 @@ class Supervisor:
             self.lively[name] = put
             r = self.reports.get(name)
             ending = self.finished.is_set() or self.col.clock_stop
-            if r is not None and was and not put and not r.failed and not ending:
+            if r is not None and was and not put and not r.failed and not ending \
+                    and name not in self.planned:
                 self._fail(r, "liveliness lost")
 
     def _write_disk(self) -> None:
@@ -160,7 +198,12 @@ class Supervisor:
     def _limit(self, label: str) -> float:
         if self.hang_timeout is not None:
             return self.hang_timeout
-        return max(1.0, HANG_PERIODS / topic(*label.split("/")).rate_hz)
+        limit = max(1.0, HANG_PERIODS / topic(*label.split("/")).rate_hz)
+        if label == "plant/truth" and self.rig.clock == "lockstep":
+            # a lockstep plant waits up to LOCKSTEP_TIMEOUT for a step's feedback (a driver
+            # restarting, or gone) before it steps without: waiting, not hung
+            limit += LOCKSTEP_TIMEOUT
+        return limit
 
     # -- the run ------------------------------------------------------------------------------
     def run(self) -> LaunchResult:
@@ -168,6 +211,7 @@ class Supervisor:
         run_dir.mkdir(parents=True, exist_ok=True)
         for name in NODE_ORDER:  # a reused directory: only this run's final diags count
             final_diag_path(run_dir, name).unlink(missing_ok=True)
+        (run_dir / "can.log").unlink(missing_ok=True)  # the driver appends (a restart's too)
         scen_file = write_scenario(run_dir, self.scn.raw)
         self.rec = McapRecorder(run_dir / "run.mcap")
         writer = threading.Thread(target=self._write_disk, name="mcap-writer", daemon=True)
@@ -188,7 +232,8 @@ class Supervisor:
             injector = None
             if self.scn.faults:  # the scenario's [[fault]] campaign (hil/rig/faults.py)
                 injector = FaultInjector(self.scn.faults, node.session, rig, self._pid,
-                                         self._sim_time, threading.Event())
+                                         self._sim_time, threading.Event(),
+                                         restart=self.restart_node, signer=self.signer)
                 threading.Thread(target=injector.run, name="faults", daemon=True).start()
             try:
                 self._start_nodes(scen_file)
@@ -196,10 +241,12 @@ class Supervisor:
                 self._supervise(node.stop)
             finally:
                 interrupted = node.stop.is_set()  # Ctrl-C / SIGTERM to the launcher
-                self.finished.set()
+                with self.lock:  # no restart starts a node after this
+                    self.finished.set()
                 if injector is not None:  # a node it stopped is continued, to be stopped
                     injector.finish()
                     self.fault_errors = injector.errors
+                    self.fault_sent = sorted(injector.sent, key=lambda r: r["t"])
                 _stop_all(self.procs, self.stop_ramp + 1.0)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
@@ -231,6 +278,8 @@ class Supervisor:
             summary["restarts"] = self.restarts
         if self.scn.faults:
             summary["fault_errors"] = self.fault_errors
+            summary["fault_sent"] = self.fault_sent
+        summary["foreign_samples"] = dict(self.foreign)  # by key; recorded as FOREIGN + key
         write_summary(run_dir, summary)
         return LaunchResult(run_dir, summary, self.reports)
 
@@ -265,7 +314,7 @@ class Supervisor:
         # and accept on their inputs only what the rig's own nodes sent: a key for this run,
         # in their environment only (hil.transport.auth)
         self.env = dict(os.environ, PYTHONUNBUFFERED="1", **{SUPERVISOR_ENV: str(os.getpid()),
-                                                             AUTH_ENV: new_key()})
+                                                             AUTH_ENV: self.run_key})
         self.scen_file = scen_file
         for name in NODE_ORDER:
             self._start_node(name, scen_file)
@@ -279,6 +328,7 @@ class Supervisor:
             stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
         log.close()
         self.reports[name].pid = self.procs[name].pid
+        self.reports[name].t_start = time.monotonic()
         if len(self.procs) == len(NODE_ORDER):  # all four (at the start, and on a restart)
             tmp = self.run_dir / "pids.json.tmp"
             tmp.write_text(json.dumps({n: p.pid for n, p in self.procs.items()}))
@@ -338,7 +388,9 @@ class Supervisor:
             p = self.procs[r.name]
             if r.restart_at is None:
                 pol = self.rig.restart_of(r.name)
-                r.restart_at = now + pol.backoff * 2 ** r.restarts
+                if now - r.t_start >= BACKOFF_RESET_S:  # it ran well before it failed
+                    r.streak = 0
+                r.restart_at = now + pol.backoff * 2 ** r.streak
                 if p.poll() is None:  # hung: it goes before its successor comes
                     p.send_signal(signal.SIGCONT)
                     p.kill()
@@ -348,14 +400,51 @@ class Supervisor:
                                   "t_failed_s": r.t_failed, "t_restart_s": now - self.t_launch,
                                   "t_restart_unix": time.time(), "old_pid": r.pid})
             r.restarts += 1
+            r.streak += 1
             r.failed, r.t_failed, r.t_failed_unix, r.returncode, r.restart_at = \
                 "", None, None, None, None
             self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far: no hang
             self._start_node(r.name, self.scen_file, append_log=True)
             self.restarts[-1]["pid"] = r.pid
 
+    def restart_node(self, name: str, why: str) -> None:
+        """Stop ``name`` as at the end of a run (SIGTERM; the driver ramps to neutral first)
+        and start it again at once: a ``restart`` fault (hil/rig/faults.py), not a failure.
+        Runs on the fault's thread; a node that already failed, or a run that is ending, is
+        left alone."""
+        with self.lock:
+            r, p = self.reports[name], self.procs.get(name)
+            if p is None or r.failed or self.finished.is_set() or name in self.planned:
+                return
+            self.planned.add(name)
+            self.hang_grace[name] = math.inf
+        t_stop = time.monotonic()
+        try:
+            _terminate([p])
+            _reap([p], self.stop_ramp + 1.0 if name == "driver" else STOP_GRACE)
+            with self.lock:
+                if self.finished.is_set():
+                    return
+                now = time.monotonic()
+                self.restarts.append({"node": name, "n": len(self.restarts) + 1, "why": why,
+                                      "t_failed_s": t_stop - self.t_launch,
+                                      "t_restart_s": now - self.t_launch,
+                                      "t_restart_unix": time.time(), "old_pid": r.pid,
+                                      "returncode": p.returncode})
+                self._start_node(name, self.scen_file, append_log=True)
+                self.restarts[-1]["pid"] = r.pid
+                r.returncode = None
+                self.hang_grace[name] = now + RESTART_STARTUP
+        finally:
+            with self.lock:
+                self.planned.discard(name)
+                self.hang_grace[name] = min(self.hang_grace.get(name, 0.0),
+                                            time.monotonic() + RESTART_STARTUP)
+
     def _poll_exits(self) -> None:
-        for name, p in self.procs.items():
+        for name, p in list(self.procs.items()):
+            if name in self.planned:
+                continue
             rc = p.poll()
             r = self.reports[name]
             if rc is not None and r.returncode is None:
@@ -366,12 +455,27 @@ class Supervisor:
 
     def _check_hangs(self, now: float, seen: dict[str, float]) -> None:
         """A node hangs when its output topic is silent for HANG_PERIODS of its periods
-        while its input still flows (HANG_RULES)."""
+        while its input still flows (HANG_RULES), counted from the first input it has not
+        answered (not from its last output: its input may itself have paused)."""
         for name, (out_t, in_t) in HANG_RULES.items():
             r = self.reports[name]
             last = seen.get(out_t)
-            fed = in_t is None or (in_t in seen and now - seen[in_t] < self._limit(in_t))
-            if last is not None and now - last > self._limit(out_t) and fed \
+            if last is None:
+                continue
+            silent = now - last
+            fed = True
+            if in_t is not None:
+                t_in = seen.get(in_t)
+                fed = t_in is not None and now - t_in < self._limit(in_t)
+                if t_in is None or t_in <= last:
+                    self.unanswered.pop(name, None)  # every input so far answered
+                else:  # silent since the first input it has not answered (its input too
+                    # may have been silent before, waiting on a neighbour: a restart)
+                    since = self.unanswered.get(name)
+                    if since is None or since <= last:
+                        since = self.unanswered[name] = t_in
+                    silent = min(silent, now - since)
+            if silent > self._limit(out_t) and fed \
                     and not r.failed and self.procs[name].poll() is None \
                     and now >= self.hang_grace.get(name, 0.0):  # a restarted node: a hang
                 self._fail(r, "hung")

@@ -3,12 +3,22 @@
 ```toml
 [[fault]]
 t = 8.0                    # s of simulated time (the launcher fires it when the plant is there)
-kind = "kill"              # kill | stop | garbage | foreign_frames
-node = "controller"        # kill, stop: which rig process
+kind = "kill"              # kill | stop | restart | garbage | flood | foreign_frames | sensor
+                           # | bus_down
+node = "controller"        # kill, stop, restart: which rig process (restart: not the plant)
 # stop: duration = 2.0 (SIGSTOP, then SIGCONT)
+# restart: SIGTERM (the node stops as it would at the end of a run), then the launcher starts
+#          it again at once, as [rig.restart] would after a failure
 # garbage: key = "controller/command", rate = 20 (Hz), duration = 1.0 — unsigned junk on it
-# foreign_frames: payload = "second_driver" | "lie" | "bad_crc" | "bad_counter",
-#                 rate = 50 (Hz), duration = 1.0 — another node on the CAN bus
+# flood: key, rate = 200 (Hz), duration — well-formed forgeries (a wrong MAC, a far-ahead step
+#        number, a forged timestamp) and replays of the key's last genuine message
+# foreign_frames: payload = "second_driver" | "lie" | "bad_crc" | "bad_counter" | "junk",
+#                 rate = 50 (Hz), duration = 1.0 — another node on the CAN bus ("junk":
+#                 random ids off the rig's DBC, a burst: rate up to 5,000 frames/s)
+# sensor: sensor = "dvl" | "position", duration — the navigation loses it (NaN), applied by
+#         the plant at exactly t (hil sim too: the one fault kind a run.mode = "sim" file takes)
+# bus_down: duration — the CAN interface goes down (ip link set CHANNEL down), then up again
+#           (rig.can.interface = "socketcan" only: the launcher needs CAP_NET_ADMIN)
 
 [expect]
 total_rms_max = 0.5        # m: summary table1_rms_m.total at most this
@@ -31,26 +41,41 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 __all__ = ["FAULT_KINDS", "PAYLOADS", "GARBAGE_KEYS", "FaultSpec", "Expectations",
-           "FaultError", "parse_faults", "parse_expect", "INVARIANTS"]
+           "FaultError", "parse_faults", "parse_expect", "INVARIANTS", "sensor_outages",
+           "RESTARTABLE", "SENSORS", "LIE_RPM", "LIES", "DRAWN_KINDS"]
 
-FAULT_KINDS = ("kill", "stop", "garbage", "foreign_frames")
+FAULT_KINDS = ("kill", "stop", "restart", "garbage", "flood", "foreign_frames", "sensor",
+               "bus_down")
+# what hil chaos draws from unless told otherwise (bus_down needs a socketcan rig)
+DRAWN_KINDS = tuple(k for k in FAULT_KINDS if k != "bus_down")
 NODES = ("plant", "controller", "driver", "devices")
+RESTARTABLE = ("controller", "driver", "devices")  # the plant owns the run's time and state
+SENSORS = ("dvl", "position")
 # the inputs a node subscribes to (a garbage fault feeds one of them)
 GARBAGE_KEYS = ("plant/nav", "controller/command", "driver/applied", "driver/feedback",
                 "plant/clock")
 # what a foreign CAN node sends: a second driver's ESC commands, well-formed ESC statuses that
 # lie, ESC statuses with a bad CRC-8, ESC statuses repeating one counter
-PAYLOADS = ("second_driver", "lie", "bad_crc", "bad_counter")
+PAYLOADS = ("second_driver", "lie", "bad_crc", "bad_counter", "junk")
+# what a lying ESC status claims (rev/min): this or 1,100 below it, whichever is farther from
+# the ESC's real speed; values the lie check looks for downstream
+LIE_RPM = 1487.3
+LIES = (LIE_RPM - 1100.0, LIE_RPM)
 # the checks every run of `hil test` / `hil chaos` passes unless its scenario skips them
 INVARIANTS = ("frames_within_limits", "recording_readable", "failures_named",
-              "neutral_after_loss", "esc_within_hardware", "nothing_foreign_obeyed")
-_KEYS = {"kill": {"node"}, "stop": {"node", "duration"},
-         "garbage": {"key", "rate", "duration"},
-         "foreign_frames": {"payload", "rate", "duration"}}
-_REQUIRED = {"kill": {"node"}, "stop": {"node", "duration"}, "garbage": {"key", "duration"},
-             "foreign_frames": {"payload", "duration"}}
+              "neutral_after_loss", "esc_within_hardware", "nothing_foreign_obeyed",
+              "recovered", "ends_neutral", "no_spurious_watchdog")
+_KEYS = {"kill": {"node"}, "stop": {"node", "duration"}, "restart": {"node"},
+         "garbage": {"key", "rate", "duration"}, "flood": {"key", "rate", "duration"},
+         "foreign_frames": {"payload", "rate", "duration"}, "sensor": {"sensor", "duration"},
+         "bus_down": {"duration"}}
+_REQUIRED = {"kill": {"node"}, "stop": {"node", "duration"}, "restart": {"node"},
+             "garbage": {"key", "duration"}, "flood": {"key", "duration"},
+             "foreign_frames": {"payload", "duration"}, "sensor": {"sensor", "duration"},
+             "bus_down": {"duration"}}
+_DEFAULT_RATE = {"garbage": 20.0, "flood": 200.0, "foreign_frames": 50.0}
 MAX_DURATION = 60.0  # s a fault may last (bounded load)
-MAX_RATE = 1000.0  # Hz of a garbage or foreign-frame fault
+MAX_RATE = 5000.0  # Hz of a garbage, flood or foreign-frame fault (a CAN burst: ~80 % load)
 
 
 class FaultError(ValueError):
@@ -66,12 +91,18 @@ class FaultSpec:
     key: str = ""
     rate: float = 0.0
     payload: str = ""
+    sensor: str = ""
 
     def describe(self) -> str:
         what = {"kill": f"SIGKILL {self.node}", "stop": f"SIGSTOP {self.node} {self.duration:g} s",
+                "restart": f"restart {self.node}",
                 "garbage": f"junk on {self.key} at {self.rate:g} Hz for {self.duration:g} s",
+                "flood": f"forged and replayed {self.key} at {self.rate:g} Hz for "
+                         f"{self.duration:g} s",
                 "foreign_frames": f"{self.payload} CAN frames at {self.rate:g} Hz for "
-                                  f"{self.duration:g} s"}
+                                  f"{self.duration:g} s",
+                "sensor": f"{self.sensor} lost for {self.duration:g} s",
+                "bus_down": f"CAN interface down for {self.duration:g} s"}
         return what[self.kind]
 
     def as_dict(self) -> dict[str, Any]:
@@ -116,17 +147,24 @@ def parse_faults(raw: Any) -> tuple[FaultSpec, ...]:
         if missing:
             raise FaultError(f"{where} ({kind}): {', '.join(missing)} missing")
         kw: dict[str, Any] = {"t": _number(f, "t", where, 0.0, 1e6), "kind": kind}
-        for key, options in (("node", NODES), ("key", GARBAGE_KEYS), ("payload", PAYLOADS)):
+        nodes = RESTARTABLE if kind == "restart" else NODES
+        for key, options in (("node", nodes), ("key", GARBAGE_KEYS), ("payload", PAYLOADS),
+                             ("sensor", SENSORS)):
             if key in f:
                 kw[key] = _choice(f, key, where, options)
         if "duration" in f:
             kw["duration"] = _number(f, "duration", where, 1e-3, MAX_DURATION)
         if "rate" in f:
             kw["rate"] = _number(f, "rate", where, 0.1, MAX_RATE)
-        elif kind in ("garbage", "foreign_frames"):
-            kw["rate"] = 20.0 if kind == "garbage" else 50.0
+        elif kind in _DEFAULT_RATE:
+            kw["rate"] = _DEFAULT_RATE[kind]
         out.append(FaultSpec(**kw))
     return tuple(sorted(out, key=lambda s: s.t))
+
+
+def sensor_outages(faults: tuple[FaultSpec, ...]) -> tuple[tuple[float, float, str], ...]:
+    """(from, until, sensor) of every ``sensor`` fault: what plant.sensors.Sensors takes."""
+    return tuple((f.t, f.t + f.duration, f.sensor) for f in faults if f.kind == "sensor")
 
 
 @dataclass(frozen=True)

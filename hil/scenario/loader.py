@@ -313,8 +313,14 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
         faults, expect = parse_faults(cfg["fault"]), parse_expect(cfg["expect"])
     except FaultError as e:
         raise ScenarioError(str(e)) from None
-    if faults and run["mode"] != "launch":
-        raise ScenarioError("[[fault]] needs the rig: set run.mode = \"launch\"")
+    if any(f.kind == "bus_down" for f in faults) and rig.can.get("interface") != "socketcan":
+        raise ScenarioError("[[fault]] of kind bus_down takes a CAN interface down: it needs "
+                            "rig.can.interface = \"socketcan\" (the udp_multicast bus has no "
+                            "link to take down)")
+    rig_faults = sorted({f.kind for f in faults if f.kind != "sensor"})
+    if rig_faults and run["mode"] != "launch":
+        raise ScenarioError(f"[[fault]] of kind {', '.join(rig_faults)} needs the rig: set "
+                            f"run.mode = \"launch\" (hil sim takes sensor faults only)")
     return Scenario(
         mode=run["mode"], faults=faults, expect=expect,
         rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref,

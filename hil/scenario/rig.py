@@ -17,7 +17,8 @@ class RigConfigError(ValueError):
 class RestartPolicy:
     """``[rig.restart] NODE = "on-failure"`` (or a table ``{policy = "on-failure", limit = 3,
     backoff = 0.5}``): the launcher starts the node again when it dies or hangs, at most
-    ``limit`` times, ``backoff`` s after each failure (doubled each time)."""
+    ``limit`` times, ``backoff`` s after each failure (doubled for each failure in a row
+    within 30 s of its start: hil.rig.supervisor.BACKOFF_RESET_S)."""
 
     policy: str = "no"  # no | on-failure
     limit: int = 3

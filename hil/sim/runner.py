@@ -38,6 +38,7 @@ from drivers.devices import DeviceBank
 from drivers.driver import ActuatorDriver
 from drivers.jitter import JitterConfig
 from hil.results.metrics import summarize
+from hil.scenario.faults import sensor_outages
 from hil.scenario.initial import initial_state
 from hil.scenario.loader import Scenario
 from plant.actuators import Actuators, actuators_at
@@ -110,8 +111,8 @@ def _start(scn: Scenario) -> tuple:
     refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
     s, act = initial_state(scn, refs[0])
     mem = initial_memory(cp, n0=act.n, delta_s0=act.delta_s, delta_r0=act.delta_r)
-    return (cp, L, K, refs, make_derivatives(scn.vehicle), Sensors(scn.sensors, scn.seed, L),
-            s, act, mem)
+    sensors = Sensors(scn.sensors, scn.seed, L, sensor_outages(scn.faults))
+    return (cp, L, K, refs, make_derivatives(scn.vehicle), sensors, s, act, mem)
 
 
 def run(scn: Scenario) -> SimResult:
@@ -166,6 +167,9 @@ def _result(scn: Scenario, rows: list, names: tuple[str, ...], diverged: bool, r
                         sensor_events={"dvl_dropouts": sensors.dvl_dropouts,
                                        "dvl_glitches": sensors.dvl_glitches})
     summary["command_path"] = scn.command_path
+    if scn.faults:  # hil sim takes sensor faults only (the loader refuses the others)
+        summary["faults"] = [{"t": f.t, "kind": f.kind, "node": "", "detail": f.describe()}
+                             for f in scn.faults]
     summary["param_changes"] = scheduled_changes(scn, float(cols["t"][-1]) if len(rows) else 0.0)
     if extra:
         summary.update(extra)

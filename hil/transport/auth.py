@@ -22,8 +22,10 @@ import hashlib
 import hmac
 import os
 import secrets
+import threading
 
-__all__ = ["ENV", "MAC_BYTES", "Signer", "new_key", "key_from_env"]
+__all__ = ["ENV", "MAC_BYTES", "Signer", "ReplayGuard", "REPLAY_WINDOW", "new_key",
+           "key_from_env"]
 
 ENV = "HIL_RUN_KEY"
 MAC_BYTES = 16  # of HMAC-SHA256: 128 bits, plenty against a forger who cannot see the key
@@ -65,3 +67,27 @@ class Signer:
     def verify(self, key_expr: str, payload: bytes, mac: bytes | None) -> bool:
         return mac is not None and len(mac) == MAC_BYTES and \
             hmac.compare_digest(self.sign(key_expr, payload), mac)
+
+
+REPLAY_WINDOW = 256  # MACs remembered per key (5 s of the busiest input, the 50 Hz feedback)
+
+
+class ReplayGuard:
+    """The MACs of one key's latest ``window`` messages: a second copy of one is a replay
+    (every message of the rig differs from the one before it, by its time or its step, so
+    a genuine message never repeats a MAC). Thread-safe."""
+
+    def __init__(self, window: int = REPLAY_WINDOW) -> None:
+        self.window = window
+        self._recent: dict[bytes, None] = {}
+        self._lock = threading.Lock()
+
+    def replayed(self, mac: bytes) -> bool:
+        """Whether ``mac`` was seen among the last ``window``; remembers it if not."""
+        with self._lock:
+            if mac in self._recent:
+                return True
+            self._recent[mac] = None
+            if len(self._recent) > self.window:
+                del self._recent[next(iter(self._recent))]
+            return False

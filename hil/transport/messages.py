@@ -144,7 +144,8 @@ MESSAGES: dict[str, MessageType] = {m.name: m for m in (
     MessageType("rejected", 1, (
         _f("t", "s", "the node's clock when it was refused", "F"),
         _f("topic", "", "the input it came on: node/topic", "s"),
-        _f("reason", "", "no_mac | bad_mac (not from the rig: hil.transport.auth), or the "
+        _f("reason", "", "no_mac | bad_mac (not from the rig: hil.transport.auth) | replayed "
+           "(a second copy of a rig message), or the "
            "core's reason (the driver's rejected.<reason>: stale_seq, stale_age, nonfinite...)",
            "s"),
         _f("k", "", "its step index if it decodes, else -1", "i"),

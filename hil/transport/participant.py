@@ -12,7 +12,7 @@ import time
 import traceback
 from typing import TYPE_CHECKING, Any, Callable, Mapping
 
-from hil.transport.auth import Signer
+from hil.transport.auth import REPLAY_WINDOW, ReplayGuard, Signer
 from hil.transport.messages import MESSAGES, TopicDecoder, decode, encode
 from hil.transport.session import open_session
 from hil.transport.topics import NODES, alive_key, topic
@@ -151,6 +151,7 @@ class Participant:
         assert msg_type in MESSAGES
 
         signer = self.signer
+        guard = ReplayGuard(REPLAY_WINDOW)  # a second copy of a signed message is refused
 
         def on_sample(sample: Any) -> None:
             try:
@@ -161,6 +162,10 @@ class Participant:
                     if not signer.verify(key, payload, mac):
                         self._refuse(label, msg_type, payload,
                                      "no_mac" if mac is None else "bad_mac")
+                        return
+                    assert mac is not None
+                    if guard.replayed(mac):
+                        self._refuse(label, msg_type, payload, "replayed")
                         return
                 msg = self.decoder(label, msg_type, payload)
                 if msg is not None:

@@ -34,6 +34,7 @@ time). The pure pieces (:func:`frame_bits`, :class:`BusPacer`, :class:`LoadMeter
 from __future__ import annotations
 
 import abc
+import errno
 import math
 import os
 import select
@@ -130,6 +131,21 @@ def _drop_own_port(sock: socket.socket, port: int) -> Any:
     except OSError:
         return None
     return code
+
+
+# errno of a socket whose interface is down (or was, and told the socket once): a CAN link
+# that may come back, not a broken bus
+LINK_ERRNOS = frozenset({errno.ENETDOWN})
+
+
+def _errno(e: BaseException) -> int | None:
+    """The errno behind a transport error (python-can wraps OSError in CanOperationError,
+    with the errno as ``error_code``)."""
+    for err in (e, e.__cause__, e.__context__):
+        code = getattr(err, "errno", None) or getattr(err, "error_code", None)
+        if isinstance(code, int):
+            return code
+    return None
 
 
 class _PythonCanBackend(Backend):
@@ -272,7 +288,8 @@ class CanBus:
         self._lock = threading.Lock()  # the meter and counters, shared by tx and rx threads
         self._closed = False
         self._n = dict.fromkeys(("frames_sent", "frames_received", "bits_sent",
-                                 "bits_received", "send_errors", "capture_errors"), 0)
+                                 "bits_received", "send_errors", "recv_errors",
+                                 "capture_errors"), 0)
         with _OPEN_LOCK:
             _OPEN[id(self)] = self
 
@@ -321,10 +338,16 @@ class CanBus:
                                  f"{self._cfg.channel})")
         try:
             got = self._backend.recv(timeout)
-        except Exception:
+        except Exception as e:
             if self._closed:  # closed by another thread while waiting
                 return None
-            raise
+            if _errno(e) not in LINK_ERRNOS:
+                raise
+            # the interface went down (ip link set ... down, an adapter's bus-off restart):
+            # the socket reports it once; counted, and the bus is quiet until it comes back
+            with self._lock:
+                self._n["recv_errors"] += 1
+            return None
         if got is None:
             return None
         t = self._clock()
@@ -363,7 +386,8 @@ class CanBus:
             out: dict[str, float] = dict(self._n)
             out["load"] = self._meter.load(now)
         out["recv_skipped"] = self._backend.skipped
-        out["errors"] = out["send_errors"] + out["recv_skipped"] + out["capture_errors"]
+        out["errors"] = (out["send_errors"] + out["recv_errors"] + out["recv_skipped"]
+                         + out["capture_errors"])
         return out
 
     def close(self) -> None:

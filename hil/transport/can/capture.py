@@ -28,7 +28,9 @@ class CaptureWriter:
     """
 
     def __init__(self, path: str | os.PathLike[str], *, channel: str = "can0",
-                 time_offset: float | None = None) -> None:
+                 time_offset: float | None = None, append: bool = False) -> None:
+        """``append``: add to an existing ``.log`` (a restarted node's capture goes on where
+        its predecessor's ended); the other formats are written whole."""
         import can
 
         self.path = Path(path)
@@ -44,10 +46,13 @@ class CaptureWriter:
         self._log = None
         self._writer: Any = None
         if suffix == ".log":
-            self._log = open(self.path, "w", encoding="ascii")
+            self._log = open(self.path, "a" if append else "w", encoding="ascii")
             self._log_ch = f"can{channel}" if str(channel).isdigit() else str(channel)
             self._first_t: float | None = None
         else:
+            if append:
+                raise BusConfigError(f"only a .log capture can be appended to, not "
+                                     f"{self.path.name!r}")
             self._channel = 1
             self._writer = {".asc": can.ASCWriter, ".blf": can.BLFWriter}[suffix](self.path)
         self._flush = suffix in _TEXT_FORMATS
