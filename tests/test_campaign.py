@@ -229,6 +229,49 @@ def test_the_new_invariants_fail_on_the_evidence_that_breaks_them(tmp_path):
         {"node": "devices", "kind": "stop", "detail": ""}]).ok  # a fault that excuses it
 
 
+def test_neutral_after_loss_takes_the_clock_and_a_return_into_account(tmp_path):
+    """After a lost controller: in lockstep the bound is of simulated time; a node back
+    before neutral is held to a ramp under way, and one back before the watchdog to nothing."""
+    from drivers.codec import FrameEncoder
+    from hil.campaign.expect import _neutral_after_loss
+    from hil.scenario.actuation import device_config, driver_config
+
+    scn = load_scenario("figure8")
+    drv, dev = driver_config(scn)[0], device_config(scn)
+    enc = FrameEncoder()
+    kill = {"t": 1.0, "kind": "kill", "node": "controller", "detail": "", "t_unix": 1.0}
+
+    def frames(rpms, t0=1.0, dt=0.1):
+        out = []
+        for i, n in enumerate(rpms):
+            t = t0 + dt * i
+            out += [(t, enc.encode_fin_command(j, 0.0, True)) for j in (1, 2, 3, 4)]
+            out.append((t, enc.encode_esc_command(n, True)))
+        return out
+
+    slow_neutral = frames([1000.0 - 20.0 * i for i in range(50)] + [0.0])  # 0 rpm at 6 s
+    # wall: 5 s to neutral is past the 4.55 s bound
+    (tmp_path / "w").mkdir()
+    c = _neutral_after_loss(_evidence(tmp_path / "w", slow_neutral), drv, dev, [kill], [])
+    assert not c.ok and "neutral on the bus 5.00 s later (bound 4.55 s)" in c.evidence
+    # lockstep, simulated time at a tenth of real time: 5 s of wall is 0.5 s simulated
+    (tmp_path / "l").mkdir()
+    truth = [("plant/truth", 0.5 + 0.1 * i, {"t": 0.5 + 0.01 * i}) for i in range(60)]
+    c = _neutral_after_loss(_evidence(tmp_path / "l", slow_neutral, messages=truth), drv, dev,
+                            [kill], [], lockstep=True)
+    assert c.ok and "simulated time went on only" in c.evidence
+    # back (continued) before neutral: the ramp must have been going down, not up
+    stop = {**kill, "kind": "stop"}
+    cont = {**kill, "kind": "cont", "t_unix": 3.0}
+    (tmp_path / "r").mkdir()
+    up = frames([1000.0, 900.0, 800.0, 700.0, 900.0, 1000.0, 1100.0, 1200.0] * 3)
+    c = _neutral_after_loss(_evidence(tmp_path / "r", up), drv, dev, [stop, cont], [])
+    assert not c.ok and "of them up (the ramp to neutral was not under way)" in c.evidence
+    early = {**cont, "t_unix": 1.2}  # back before the 0.3 s watchdog
+    c = _neutral_after_loss(Evidence(tmp_path / "r"), drv, dev, [stop, early], [])
+    assert c.ok and "before the driver's watchdog" in c.evidence
+
+
 @pytest.mark.slow
 def test_hil_test_runs_the_shipped_failsafe_scenarios_and_writes_valid_junit(tmp_path):
     """The failsafe cases of docs/architecture.md as scenario files, each with its faults and

@@ -285,23 +285,46 @@ def _neutral_after_loss(ev: Evidence, drv: Any, dev: Any, faults: list[dict],
     if not losses:
         return Check("neutral_after_loss", True, "no node was lost")
     first = min(losses, key=lambda f: f["t_unix"])
-    back = [r["t_restart_unix"] for r in restarts
-            if r["node"] == first["node"] and r["t_restart_unix"] >= first["t_unix"]]
+    # when it came back: restarted, or continued after a stop
+    back = sorted([r["t_restart_unix"] for r in restarts
+                   if r["node"] == first["node"] and r["t_restart_unix"] >= first["t_unix"]]
+                  + [f["t_unix"] for f in faults if f["kind"] == "cont"
+                     and f["node"] == first["node"] and f["t_unix"] >= first["t_unix"]])
     if first["node"] in ("controller", "plant"):
         bound = drv.watchdog_timeout + drv.neutral_time + SLACK_S
-        if back and back[0] - first["t_unix"] < bound:
-            return _ramping_down(ev, drv, first, back[0])
+        t_loss = first["t_unix"]
+        deadline = t_loss + bound
+        if lockstep:
+            # the driver's watchdog and ramp run on simulated time: the bound is of simulated
+            # time, from the plant's time at the loss (which stops with a dead plant)
+            s_loss = max((ts for tw, ts in ev.rec.truth_t if tw <= t_loss), default=first["t"])
+            due = [tw for tw, ts in ev.rec.truth_t if tw > t_loss and ts >= s_loss + bound]
+            if not due:
+                last = max((ts for _, ts in ev.rec.truth_t), default=s_loss)
+                return Check("neutral_after_loss", True,
+                             f"{first['node']} lost at {first['t']:.1f} s (lockstep): "
+                             f"simulated time went on only {max(0.0, last - s_loss):.2f} s "
+                             f"after it, short of the {bound:.2f} s bound")
+            deadline = min(due)
+        if back and back[0] < deadline:
+            t0 = t_loss + drv.watchdog_timeout + drv.neutral_period + 0.1
+            if lockstep:  # the watchdog fired when simulated time got there, if it did
+                w = s_loss + drv.watchdog_timeout + drv.neutral_period + 0.1
+                t0 = min((tw for tw, ts in ev.rec.truth_t if tw > t_loss and ts >= w),
+                         default=math.inf)
+            return _ramping_down(ev, drv, first, back[0], t0)
         fins: list[float | None] = [None] * 4
         for t, name, sig in ev.tx:
-            if t < first["t_unix"]:
+            if t < t_loss:
                 continue
             if name.startswith("FIN") and name.endswith("_Command"):
                 fins[int(name[3]) - 1] = sig["Angle"]
             elif name == "ESC_Command" and sig["RPM_Setpoint"] == 0.0 and fins == [0.0] * 4:
-                took = t - first["t_unix"]
-                return Check("neutral_after_loss", took <= bound,
+                return Check("neutral_after_loss", t <= deadline,
                              f"{first['node']} lost at {first['t']:.1f} s: neutral on the bus "
-                             f"{took:.2f} s later (bound {bound:.2f} s)")
+                             f"{t - t_loss:.2f} s later (bound {bound:.2f} s"
+                             + (f" of simulated time: {deadline - t_loss:.2f} s here)"
+                                if lockstep else ")"))
         return Check("neutral_after_loss", False, f"{first['node']} lost at "
                      f"{first['t']:.1f} s: the driver's commands never reached neutral")
     if first["node"] == "driver":
@@ -330,16 +353,22 @@ def _neutral_after_loss(ev: Evidence, drv: Any, dev: Any, faults: list[dict],
     return Check("neutral_after_loss", True, f"{first['node']} lost: no bound stated for it")
 
 
-def _ramping_down(ev: Evidence, drv: Any, lost: dict[str, Any], t_back: float) -> Check:
-    """A node restarted before neutral could be reached: between the driver's watchdog and
-    the restart, its ESC commands must only go down (the ramp to neutral under way)."""
-    t0 = lost["t_unix"] + drv.watchdog_timeout + drv.neutral_period + 0.1
+def _ramping_down(ev: Evidence, drv: Any, lost: dict[str, Any], t_back: float,
+                  t0: float) -> Check:
+    """A node back (restarted, or continued after a stop) before neutral could be reached:
+    between the driver's watchdog (``t0``, wall time) and its return, the ESC commands must
+    only go down (the ramp to neutral under way). Back before the watchdog: nothing to ramp."""
+    if t_back <= t0:
+        return Check("neutral_after_loss", True,
+                     f"{lost['node']} lost at {lost['t']:.1f} s and back "
+                     f"{t_back - lost['t_unix']:.2f} s later, before the driver's watchdog "
+                     f"({drv.watchdog_timeout:g} s) could fire")
     # until the driver took the new process's first command (its driver/applied answer)
     t_end = min((t for t, _, ok in ev.rec.applied if t > t_back and ok), default=t_back) - 0.05
     rpm = [n for _, n in ev.esc_commands(t0, t_end)]
     up = [b for a, b in zip(rpm, rpm[1:]) if abs(b) > abs(a) + 0.1]
     return Check("neutral_after_loss", bool(rpm) and not up,
-                 f"{lost['node']} lost at {lost['t']:.1f} s and restarted "
+                 f"{lost['node']} lost at {lost['t']:.1f} s and back "
                  f"{t_back - lost['t_unix']:.2f} s later: {len(rpm)} ESC commands between "
                  f"the watchdog and its first command, " + (
                      f"{len(up)} of them up (the ramp to neutral was not under way)" if up else
@@ -387,10 +416,17 @@ def _nothing_foreign_obeyed(ev: Evidence, faults: list[dict], k_end: int,
     if stray_nav:
         problems.append(f"{len(stray_nav)} controller commands answer no genuine nav sample "
                         f"(first k = {stray_nav[0]})")
-    # the plant's own initial state (held until the first feedback comes) is no feedback
+    # the plant's own initial state (held until the first feedback comes), as it is or as
+    # the ESC's status reports it (its speed's resolution: a first feedback the recorder may have
+    # missed while its subscription reached the driver), is no foreign value
+    from drivers.codec import load_database
+
+    step = float(load_database().get_message_by_name("ESC_Status").get_signal_by_name(
+        "RPM").scale)
     initial = rec.truth_act_n[:1]
     used = rec.truth_act_n[1:]
-    stray_fb = [n for n in used if n not in rec.feedback_n and n not in initial]
+    stray_fb = [n for n in used if n not in rec.feedback_n
+                and not any(abs(n - a) <= step / 2 + 1e-9 for a in initial)]
     seen.append(f"{len(used)} actuator states used by the plant")
     if stray_fb:
         problems.append(f"{len(stray_fb)} actuator states the plant used are no genuine "

@@ -87,6 +87,7 @@ RESTART_STARTUP = 5.0  # s a restarted node has to speak before its silence is a
 # backoff (a node that keeps failing at once waits twice as long each time; one that ran well
 # for a while is not punished for the failures of long ago)
 BACKOFF_RESET_S = 30.0
+END_TOKEN_SLACK_S = 0.5  # s before its last step a plant's token may go at a clean end
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
@@ -252,8 +253,13 @@ class Supervisor:
                     if self.reports[name].returncode is None:
                         self.reports[name].returncode = p.returncode
                 pr = self.reports["plant"]
-                if pr.returncode == 0 and pr.failed == "liveliness lost":
-                    pr.failed, pr.t_failed = "", None  # its token went with a clean end of run
+                last_truth = self.col.last_seen.get("plant/truth", math.inf)
+                if pr.returncode == 0 and pr.failed == "liveliness lost" and \
+                        pr.t_failed is not None and \
+                        self.t_launch + pr.t_failed >= last_truth - END_TOKEN_SLACK_S:
+                    # its token went with a clean end of run (after its last step; a plant
+                    # that lost it mid-run — stopped, starved — and then went on stays named)
+                    pr.failed, pr.t_failed, pr.t_failed_unix = "", None, None
                 can_stop.set()
                 can_thread.join(timeout=2.0)
                 for s in subs:
