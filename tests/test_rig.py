@@ -463,6 +463,15 @@ def test_a_junk_flood_below_ninety_percent_bus_load_loses_no_genuine_command(tmp
     sent = drv["frames.command"] + drv["frames.neutral"]  # 5 frames each: ESC + 4 fins
     obeyed = sum(dev[f"rx.{d}.commands"] for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
     assert obeyed == sent > 0, (obeyed, sent)
-    assert all(dev[f"watchdog.{d}.trips"] == 0 for d in ("esc", "fin1", "fin2", "fin3", "fin4"))
+    # no device's watchdog while the driver commanded (hil test's no_spurious_watchdog, from
+    # the recorded statuses: the end of the run, the driver gone first, may trip one)
+    from hil.campaign.expect import Evidence, _no_spurious_watchdog
+
+    c = _no_spurious_watchdog(Evidence(run_dir), [])
+    assert c.ok, c.evidence
     assert dev["rx.unknown_id"] >= flood["frames"]  # the junk arrived too, all of it
-    assert drv["watchdog.trips"] == 0 and drv["bus.conflict_frames"] == 0
+    # no trip while the controller commanded (a trip then would be followed by a recovery);
+    # the one the end of the run may bring (its last command, then the launcher's stop more
+    # than the watchdog's 0.3 s later on a loaded machine) is not a lost command
+    assert drv["watchdog.recoveries"] == 0 and drv["watchdog.trips"] <= 1, drv
+    assert drv["bus.conflict_frames"] == 0
