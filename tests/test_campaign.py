@@ -229,6 +229,21 @@ def test_the_new_invariants_fail_on_the_evidence_that_breaks_them(tmp_path):
         {"node": "devices", "kind": "stop", "detail": ""}]).ok  # a fault that excuses it
 
 
+def test_a_fault_that_could_not_be_injected_fails_the_run(tmp_path):
+    from drivers.codec import FrameEncoder
+
+    scn = load_scenario("figure8", {"run": {"mode": "launch"}, "fault": [
+        {"t": 1.0, "kind": "flood", "key": "plant/nav", "duration": 1.0}]})
+    enc = FrameEncoder()
+    _evidence(tmp_path, [(0.1, enc.encode_esc_command(0.0, True))])
+    summary = {"faults": [], "fault_errors": ["flood at t = 1: flood: no genuine message on "
+                                              "plant/nav in 2 s"], "steps": {"truth": 0}}
+    c = {c.name: c for c in evaluate(scn, tmp_path, summary)}["faults_injected"]
+    assert not c.ok and "no genuine message on plant/nav" in c.evidence
+    c = {c.name: c for c in evaluate(scn, tmp_path, {**summary, "fault_errors": []})}
+    assert c["faults_injected"].ok
+
+
 def test_neutral_after_loss_takes_the_clock_and_a_return_into_account(tmp_path):
     """After a lost controller: in lockstep the bound is of simulated time; a node back
     before neutral is held to a ramp under way, and one back before the watchdog to nothing."""

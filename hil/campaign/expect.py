@@ -3,6 +3,10 @@ rig left on disk — the driver's CAN capture (``can.log``: what it put on the b
 launcher's recording (``run.mcap``: every topic and every frame on the bus, foreign ones too)
 and the summary's metrics — not from the nodes' own counters of their good behaviour.
 
+Before them, ``faults_injected`` (every run with faults, not skippable): the launcher injected
+every fault (``summary.json`` ``fault_errors`` is empty); a fault that did not happen proves
+nothing.
+
 Invariants (every run, unless ``[expect] skip`` names one; hil.scenario.faults.INVARIANTS):
 
 - ``frames_within_limits``: every command frame the driver sent is within the limits: |n| <=
@@ -13,9 +17,11 @@ Invariants (every run, unless ``[expect] skip`` names one; hil.scenario.faults.I
   hit by a kill or stop fault is named at or after the fault (or restarted after it, under
   ``[rig.restart]``);
 - ``neutral_after_loss``: after a kill or stop of the controller or the plant, the driver's
-  commands are neutral (0 rev/min, fins 0) within its watchdog plus its neutral ramp (+1 s);
-  after one of the driver, every device reports its watchdog (it went to its safe output:
-  0 rev/min, fin 0) within the devices' watchdog time (+1 s);
+  commands are neutral (0 rev/min, fins 0) within its watchdog plus its neutral ramp (+1 s;
+  of simulated time in lockstep) — or, if the node is back (continued, restarted) before
+  then, they only went down from the watchdog to its return; after one of the driver, every
+  device reports its watchdog (it went to its safe output: 0 rev/min, fin 0) within the
+  devices' watchdog time (+1 s);
 - ``esc_within_hardware``: no ESC status on the bus shows a speed the ESC is not built for
   (reverse on a forward-only ESC, past its ceiling), whoever commanded it;
 - ``nothing_foreign_obeyed``: nothing a ``garbage``, ``flood`` or ``foreign_frames`` fault
@@ -182,6 +188,11 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
     drv = driver_config(scn)[0]
     dev = device_config(scn)
     faults = summary.get("faults", [])
+    if scn.faults:  # a fault that could not be injected leaves nothing to judge (not skippable)
+        errors = summary.get("fault_errors", [])
+        out.append(Check("faults_injected", not errors,
+                         "; ".join(errors) if errors else
+                         f"{len(scn.faults)} fault(s) injected, {len(faults)} announced"))
     restarts = summary.get("restarts", [])
     ev = Evidence(d)
     k_end = int(math.floor(scn.duration / scn.controller.period + 1e-9))
