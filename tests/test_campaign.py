@@ -50,6 +50,8 @@ SHIPPED = Path(__file__).resolve().parent.parent / "hil" / "scenarios" / "tests"
     ({"t": 1.0, "kind": "flood", "key": "plant/truth", "duration": 1.0}, "key must be one of"),
     ({"t": 1.0, "kind": "foreign_frames", "payload": "junk", "duration": 1.0, "node": "plant"},
      "unknown key"),
+    ({"t": 1.0, "kind": "bus_down", "duration": 1.0}, "needs rig.can.interface"),
+    ({"t": 1.0, "kind": "bus_down"}, "duration missing"),
 ])
 def test_a_bad_fault_is_a_clear_error_at_load_time(fault, why):
     with pytest.raises(ScenarioError, match=why):
