@@ -96,6 +96,21 @@ class Recording:
     truth: int  # plant/truth records
     truth_t: list[tuple[float, float]]  # (wall time recorded, simulated time) of each
 
+    # lockstep: simulated time is what the watchdogs and ramps run on
+    def sim_at(self, t_wall: float, default: float) -> float:
+        """The plant's simulated time as recorded at or before wall time ``t_wall``."""
+        return max((ts for tw, ts in self.truth_t if tw <= t_wall), default=default)
+
+    def wall_when(self, s_sim: float, after: float) -> float:
+        """The first wall time after ``after`` at which simulated time had reached
+        ``s_sim`` (inf: the run never got there)."""
+        return min((tw for tw, ts in self.truth_t if tw > after and ts >= s_sim),
+                   default=math.inf)
+
+    def sim_end(self, default: float) -> float:
+        """The last simulated time recorded."""
+        return max((ts for _, ts in self.truth_t), default=default)
+
 
 def read_recording(path: Path) -> Recording:
     from hil.rig.recorder import read_mcap
@@ -308,21 +323,18 @@ def _neutral_after_loss(ev: Evidence, drv: Any, dev: Any, faults: list[dict],
         if lockstep:
             # the driver's watchdog and ramp run on simulated time: the bound is of simulated
             # time, from the plant's time at the loss (which stops with a dead plant)
-            s_loss = max((ts for tw, ts in ev.rec.truth_t if tw <= t_loss), default=first["t"])
-            due = [tw for tw, ts in ev.rec.truth_t if tw > t_loss and ts >= s_loss + bound]
-            if not due:
-                last = max((ts for _, ts in ev.rec.truth_t), default=s_loss)
+            s_loss = ev.rec.sim_at(t_loss, first["t"])
+            deadline = ev.rec.wall_when(s_loss + bound, t_loss)
+            if deadline == math.inf:
                 return Check("neutral_after_loss", True,
                              f"{first['node']} lost at {first['t']:.1f} s (lockstep): "
-                             f"simulated time went on only {max(0.0, last - s_loss):.2f} s "
+                             f"simulated time went on only "
+                             f"{max(0.0, ev.rec.sim_end(s_loss) - s_loss):.2f} s "
                              f"after it, short of the {bound:.2f} s bound")
-            deadline = min(due)
         if back and back[0] < deadline:
-            t0 = t_loss + drv.watchdog_timeout + drv.neutral_period + 0.1
-            if lockstep:  # the watchdog fired when simulated time got there, if it did
-                w = s_loss + drv.watchdog_timeout + drv.neutral_period + 0.1
-                t0 = min((tw for tw, ts in ev.rec.truth_t if tw > t_loss and ts >= w),
-                         default=math.inf)
+            wd = drv.watchdog_timeout + drv.neutral_period + 0.1  # the watchdog has fired
+            # (lockstep: when simulated time got there, if it did)
+            t0 = ev.rec.wall_when(s_loss + wd, t_loss) if lockstep else t_loss + wd
             return _ramping_down(ev, drv, first, back[0], t0)
         fins: list[float | None] = [None] * 4
         for t, name, sig in ev.tx:
@@ -342,15 +354,14 @@ def _neutral_after_loss(ev: Evidence, drv: Any, dev: Any, faults: list[dict],
         bound = dev.watchdog_timeout + SLACK_S  # each device's watchdog: to its safe output
         t_loss = first["t_unix"]
         if lockstep:  # the devices' watchdog runs on simulated time, which waits for the driver
-            due = [tw for tw, ts in ev.rec.truth_t
-                   if tw >= t_loss and ts >= first["t"] + dev.watchdog_timeout]
-            if not due:
-                last = max((ts for _, ts in ev.rec.truth_t), default=first["t"])
+            due = ev.rec.wall_when(first["t"] + dev.watchdog_timeout, t_loss)
+            if due == math.inf:
+                last = ev.rec.sim_end(first["t"])
                 return Check("neutral_after_loss", True,
                              f"driver lost at {first['t']:.1f} s (lockstep): simulated time "
                              f"went on only {max(0.0, last - first['t']):.2f} s after it, "
                              f"short of the devices' {dev.watchdog_timeout:g} s watchdog")
-            bound += due[0] - t_loss  # from when simulated time got there
+            bound += due - t_loss  # from when simulated time got there
         safe: dict[str, float] = {}
         for t, name, sig in ev.rec.status:
             if t >= first["t_unix"] and sig.get("Fault_Watchdog") and name not in safe:
@@ -494,16 +505,13 @@ def _recovered(ev: Evidence, drv: Any, period: float, faults: list[dict],
                                 f"the ESC at {st[-1][1]:g} rpm")
         t_by = t + RESUME_S
         if lockstep:  # RESUME_S of simulated time (which waits while a node is down)
-            sim = [ts for tw, ts in ev.rec.truth_t if tw <= t]
-            s0 = max(sim, default=0.0)
-            due = [tw for tw, ts in ev.rec.truth_t if tw > t and ts >= s0 + RESUME_S]
-            if not due:
-                last = max((ts for _, ts in ev.rec.truth_t), default=s0)
-                seen.append(f"{node} {what}: run ended {max(0.0, last - s0):.1f} s of "
-                            f"simulated time after (the resumption is checked from "
-                            f"{RESUME_S:g} s)")
+            s0 = ev.rec.sim_at(t, 0.0)
+            t_by = ev.rec.wall_when(s0 + RESUME_S, t)
+            if t_by == math.inf:
+                seen.append(f"{node} {what}: run ended "
+                            f"{max(0.0, ev.rec.sim_end(s0) - s0):.1f} s of simulated time "
+                            f"after (the resumption is checked from {RESUME_S:g} s)")
                 continue
-            t_by = min(due)
         elif end - t < RESUME_S:
             seen.append(f"{node} {what}: run ended {max(0.0, end - t):.1f} s after (the "
                         f"resumption is checked from {RESUME_S:g} s)")
