@@ -275,14 +275,14 @@ class FaultInjector:
                 stuck.append(enc.encode_esc_status(lie(), 1.0, 24.0, 25.0))
             return stuck[0]
 
-        def listen(bus: Any, timeout: float = 0.0) -> bool:
+        def listen(bus: Any, timeout: float = 0.0) -> None:
             """Drain what is waiting (``timeout``: wait that long for the first ESC status);
-            the ESC's own statuses tell where it is. Whether one was heard."""
+            the ESC's own statuses tell where it is."""
             heard, end = False, time.monotonic() + timeout
             while True:
                 f = bus.recv(max(0.0, end - time.monotonic()) if not heard else 0.0)
                 if f is None:
-                    return heard
+                    return
                 got = dec.dbc_signals(f.arbitration_id, f.data, f.is_extended_id)
                 if got is not None and got[0] == "ESC_Status" and \
                         abs(got[1]["RPM"] - lie_lo) > 0.05 and abs(got[1]["RPM"] - lie_hi) > 0.05:
@@ -308,10 +308,10 @@ class FaultInjector:
         may run faster or slower than real time, and the fault lasts as long in it)."""
         n, sent = int(spec.duration * spec.rate), 0
         t0, t0_unix = time.monotonic(), time.time()
-        lockstep = getattr(self.rig, "clock", "wall") == "lockstep"
+        lockstep = self.rig.clock == "lockstep"
         s0 = self.sim_time()  # the plant's time as the first goes out (not t: a fault may
         # have waited for a genuine message to forge, or for a status to lie about)
-        period = 1.0 / (spec.rate * float(getattr(self.rig, "time_scale", 1.0) or 1.0))
+        period = 1.0 / (spec.rate * self.rig.time_scale)
         try:
             while sent < n:
                 if lockstep:  # due: those up to the plant's time (the first at once)

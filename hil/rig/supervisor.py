@@ -402,16 +402,25 @@ class Supervisor:
                     p.kill()
             if now < r.restart_at or p.poll() is None:
                 continue
-            self.restarts.append({"node": r.name, "n": r.restarts + 1, "why": r.failed,
-                                  "t_failed_s": r.t_failed, "t_restart_s": now - self.t_launch,
-                                  "t_restart_unix": time.time(), "old_pid": r.pid})
+            why, t_failed = r.failed, r.t_failed
             r.restarts += 1
             r.streak += 1
             r.failed, r.t_failed, r.t_failed_unix, r.returncode, r.restart_at = \
                 "", None, None, None, None
-            self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far: no hang
-            self._start_node(r.name, self.scen_file, append_log=True)
-            self.restarts[-1]["pid"] = r.pid
+            self._respawn(r, why, t_failed, now)
+
+    def _respawn(self, r: NodeReport, why: str, t_failed_s: float | None, now: float,
+                 **extra: Any) -> None:
+        """Start ``r``'s node again (its log appended to), list the restart in the summary
+        (``n``: this node's how-many-th) and give it RESTART_STARTUP to speak before its
+        silence is a hang."""
+        n = 1 + sum(1 for x in self.restarts if x["node"] == r.name)
+        self.restarts.append({"node": r.name, "n": n, "why": why, "t_failed_s": t_failed_s,
+                              "t_restart_s": now - self.t_launch,
+                              "t_restart_unix": time.time(), "old_pid": r.pid, **extra})
+        self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far: no hang
+        self._start_node(r.name, self.scen_file, append_log=True)
+        self.restarts[-1]["pid"] = r.pid
 
     def restart_node(self, name: str, why: str) -> None:
         """Stop ``name`` as at the end of a run (SIGTERM; the driver ramps to neutral first)
@@ -431,16 +440,9 @@ class Supervisor:
             with self.lock:
                 if self.finished.is_set():
                     return
-                now = time.monotonic()
-                self.restarts.append({"node": name, "n": len(self.restarts) + 1, "why": why,
-                                      "t_failed_s": t_stop - self.t_launch,
-                                      "t_restart_s": now - self.t_launch,
-                                      "t_restart_unix": time.time(), "old_pid": r.pid,
-                                      "returncode": p.returncode})
-                self._start_node(name, self.scen_file, append_log=True)
-                self.restarts[-1]["pid"] = r.pid
+                self._respawn(r, why, t_stop - self.t_launch, time.monotonic(),
+                              returncode=p.returncode)
                 r.returncode = None
-                self.hang_grace[name] = now + RESTART_STARTUP
         finally:
             with self.lock:
                 self.planned.discard(name)
