@@ -81,6 +81,7 @@ DECODER_COUNTERS = (
     "bad_checksum",
     "bad_counter",
     "counter_gap",
+    "counter_clash",
     "accepted",
 )
 
@@ -567,7 +568,11 @@ class FrameDecoder:
 
     Checks, in order (one reason counted per rejected frame): unknown id (or an extended id),
     DLC != 8, checksum, counter equal to the last accepted one of that id (a repeat or stale
-    frame). A forward jump of the counter is accepted and counted as ``counter_gap``.
+    frame). A forward jump of the counter is accepted and counted as ``counter_gap``. Of the
+    repeats, those with other bytes than the frame accepted are also counted as
+    ``counter_clash`` and flagged in :attr:`clashed` until the next call: two senders on one
+    id whose counters run together (a forger one frame ahead of a device silences it here;
+    the consumer has to know).
     Never raises on any id / payload. Field values are not range-checked here: a frame
     with a valid checksum carrying, say, State = 200 decodes to 200 (plausibility is the
     consumer's job).
@@ -578,6 +583,8 @@ class FrameDecoder:
         layouts = _layouts(self._db)
         self._by_id: dict[int, _Layout] = {lay.frame_id: lay for lay in layouts.values()}
         self._last_counter: dict[int, int] = {}
+        self._last_data: dict[int, bytes] = {}
+        self.clashed = False  # the last frame decoded was a repeat with other bytes
         self.counters: dict[str, int] = dict.fromkeys(DECODER_COUNTERS, 0)
 
     @property
@@ -588,13 +595,16 @@ class FrameDecoder:
         """Forget the last counter of one id (or of all), e.g. after a device restart."""
         if arbitration_id is None:
             self._last_counter.clear()
+            self._last_data.clear()
         else:
             self._last_counter.pop(arbitration_id, None)
+            self._last_data.pop(arbitration_id, None)
 
     def decode(
         self, arbitration_id: int, data: bytes, t: float, is_extended_id: bool = False
     ) -> Decoded | None:
         """Decode one received frame at time ``t`` (s); ``None`` if rejected."""
+        self.clashed = False
         c = self.counters
         try:
             layout = None if is_extended_id else self._by_id.get(arbitration_id)
@@ -618,10 +628,14 @@ class FrameDecoder:
         if last is not None:
             if counter == last:
                 c["bad_counter"] += 1
+                if data != self._last_data.get(layout.frame_id):
+                    c["counter_clash"] += 1
+                    self.clashed = True
                 return None
             if counter != (last + 1) % COUNTER_MODULO:
                 c["counter_gap"] += 1
         self._last_counter[layout.frame_id] = counter
+        self._last_data[layout.frame_id] = data
         c["accepted"] += 1
         plan = layout.dec
         if plan is not None:

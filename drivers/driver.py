@@ -123,6 +123,12 @@ COUNTER_WINDOW = 16
 # reach of where it was ends the streak
 STATUS_STREAK = 3
 STATUS_STREAK_S = 0.3
+# how far a device may have moved since its previous status grows with the time between
+# them up to this much: past it (a silence: the device's process stalled, or the whole
+# machine), a status far from where the device was is a jump, believed only after the
+# streak; a stream of its own rolling counter says nothing of who sent it (a burst of another
+# sender's statuses after a stall runs through every counter value in 16 frames)
+STATUS_AGE_CAP_S = 0.2
 
 
 class DriverConfigError(ValueError):
@@ -544,6 +550,7 @@ class ActuatorDriver:
         self._next_hb: float | None = None
         self._last_seq: int | None = None
         self._rx_t: list[float | None] = [None] * 5
+        self._resync_t = -math.inf  # the limiter's last resync (:meth:`_resync`)
         self._rx_sig: list[Any] = [None] * 5  # drivers.protocol.Status per device
         self._rx_fault = [False] * 5
         # the plausibility check: (t, value, counter) of each device's last status, used or
@@ -569,7 +576,7 @@ class ActuatorDriver:
             "frames.produced", "frames.command", "frames.neutral", "frames.heartbeat",
             "frames.sent", "frames.dropped_jitter",
             "watchdog.trips", "watchdog.neutral_commands", "watchdog.recoveries",
-            "limiter.resyncs", "stops",
+            "watchdog.resumed_from_status", "limiter.resyncs", "stops",
             "feedback.accepted", "feedback.rejected", "feedback.ignored",
             "feedback.implausible",
         ]
@@ -736,6 +743,8 @@ class ActuatorDriver:
                 elif seq != last + 1:
                     c["commands.seq_gap"] += 1
             self._last_seq = seq
+        if self._tripped:
+            self._resume_from_status(t)
         flags = self._apply(t, n, angles, "command")
         c["commands.accepted"] += 1
         lv = self._last_valid_t
@@ -751,6 +760,28 @@ class ActuatorDriver:
             self._update_state(t)
         return CommandResult(t, True, "", self._out_n, self._out_s, self._out_r,
                              self._out_fins, flags, seq)
+
+    def _resume_from_status(self, t: float) -> None:
+        """Leaving neutral: the thruster's ramp starts from where the ESC is by its last
+        plausible status (fresh), not from the driver's own ramp-down, which the ESC lags
+        (a bumpless return: the rate limit holds against the shaft's real speed; from the
+        setpoint, a controller restarted mid-run had the thruster held hundreds of rev/min
+        below the speed it was still turning at, the vehicle slowing for seconds more)."""
+        st, rt = self._rx_sig[0], self._rx_t[0]
+        # (not a status read up to a resync: what a stalled driver finds queued is old)
+        if st is None or rt is None or t - rt > self._cfg.status_timeout or st.fault \
+                or rt <= self._resync_t:
+            return
+        n = st.values[0]
+        if n is None or not _isfinite(n):
+            return
+        lim = self._cfg.thruster.n_max
+        n = max(-lim, min(lim, float(n)))
+        th = self._th
+        if n * th.direction < 0.0:  # turning the other way than commanded: not ours to trust
+            return
+        self._th = th._replace(value=n, zero_since=th.zero_since if n == 0.0 else None)
+        self._c["watchdog.resumed_from_status"] += 1
 
     def _reject(self, t: Any, reason: str, bad: tuple[bool, bool, bool], seq: Any) -> CommandResult:
         self._c[f"rejected.{reason}"] += 1
@@ -886,6 +917,7 @@ class ActuatorDriver:
         frames a stalled driver finds queued are as old as the stall.)"""
         self._th = ThrusterState(0.0, t, t, 0)
         self._fin_st = [ChannelState(0.0, t) for _ in range(4)]
+        self._resync_t = t
         self._c["limiter.resyncs"] += 1
 
     def stop(self, t: float) -> None:
@@ -987,6 +1019,14 @@ class ActuatorDriver:
             return ev
         ev = cod.decode(t, arbitration_id, data, ext)
         st = ev.status
+        if ev.clash and ev.heard is not None:
+            # a second sender whose counter runs with the device's took this counter first:
+            # as a jump of the device's counter (two senders interleaved), and the end of any
+            # streak (the other one is still there), so that neither stream is the clean one
+            self._jumps[ev.heard].append(True)
+            self._streak[ev.heard] = 0
+            key = f"feedback.counter_clash.{_DEVICES[ev.heard]}"
+            c[key] = c.get(key, 0) + 1
         if st is not None:
             why = self._implausible(t, st)
             if why == "sequence":  # not used, not a fault: the counter has to follow first
@@ -1054,9 +1094,10 @@ class ActuatorDriver:
             vmax, rate, tol = cfg.status_fin_max, cfg.status_fin_rate, cfg.fins.delta_max
         tol *= STATUS_TOLERANCE
 
-        def reach(a: tuple[float, Any] | None) -> bool:  # v within the device's reach of a
+        def reach(a: tuple[float, Any] | None) -> bool:  # v within the device's reach
             return a is None or a[1] is None or rate == math.inf or \
-                abs(v - a[1]) <= rate * (max(0.0, t - a[0]) + STATUS_SLACK_S) + tol
+                abs(v - a[1]) <= rate * (min(max(0.0, t - a[0]), STATUS_AGE_CAP_S)
+                                         + STATUS_SLACK_S) + tol
 
         # against where the device was (the last status within its reach of the one before,
         # used or not: a status refused for its counter still says where the device is), not

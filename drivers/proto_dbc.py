@@ -108,7 +108,7 @@ class DbcDriverCodec(DriverCodec):
         except TypeError:
             heard = None
         if d is None:
-            return RxEvent("rejected", None, heard)
+            return RxEvent("rejected", None, heard, self.dec.clashed)
         idx = self._names.get(d.name)
         if idx is None:
             return _IGNORED

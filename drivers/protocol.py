@@ -118,11 +118,14 @@ class RxEvent(NamedTuple):
     "partial" (a frame inside a multi-frame transfer) or "node_status" (a device node's
     health, applied to the device statuses that follow). ``heard``: the device whose status
     message this frame completed, accepted or rejected (the lockstep shell waits for every
-    device to be heard), else None."""
+    device to be heard), else None. ``clash``: a rejected frame that repeated the last
+    accepted counter of its id with other bytes (a second sender on the device's status id,
+    its counter running with the device's)."""
 
     outcome: str
     status: Status | None = None
     heard: int | None = None
+    clash: bool = False
 
 
 class DeviceRx(NamedTuple):

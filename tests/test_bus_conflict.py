@@ -127,6 +127,27 @@ def test_a_device_that_really_jumped_is_believed_after_a_streak_of_consistent_st
             drv3.receive(t, *_esc_status(dev, 1200.0 + step))
             used.append(drv3.feedback(t).n)
         assert 387.0 not in used and used[-1] is not None, ratio
+    # a forger whose counter runs with the ESC's, each lie just ahead of the ESC's status
+    # with the same counter (1 in 16 starts: the shipped lying-status scenario met it), and a
+    # stall of the whole machine after which the forger catches up in a burst: no lie used,
+    # the ESC's own speed is the feedback again once the forger stops
+    for stall in (0.0, 1.0):
+        for lead in range(16):
+            drv4 = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))
+            dev, forger = FrameEncoder(), FrameEncoder()
+            for _ in range(lead):
+                _esc_status(forger, 0.0)
+            used, t = [], 0.0
+            for k in range(300):
+                t = 0.02 * k + (stall if k >= 100 else 0.0)
+                if k == 100:  # after the stall: the forger's 50 missed statuses at once
+                    for j in range(50):
+                        drv4.receive(t - 0.01 + 1e-4 * j, *_esc_status(forger, 387.3))
+                if 50 <= k < 150:
+                    drv4.receive(t - 0.005, *_esc_status(forger, 387.3))
+                drv4.receive(t, *_esc_status(dev, 1360.0))
+                used.append(drv4.feedback(t).n)
+            assert 387.3 not in used and used[-1] == pytest.approx(1360.0), (stall, lead)
     # a lone wild frame between good ones never starts a streak that lands
     drv2 = ActuatorDriver(DriverConfig(status_n_max=1525.0, status_ndot_max=1000.0))
     enc2 = FrameEncoder()

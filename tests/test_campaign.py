@@ -229,6 +229,17 @@ def test_the_new_invariants_fail_on_the_evidence_that_breaks_them(tmp_path):
     assert not c.ok and "1 device statuses with the watchdog bit" in c.evidence
     assert _no_spurious_watchdog(Evidence(tmp_path / "f"), [
         {"node": "devices", "kind": "stop", "detail": ""}]).ok  # a fault that excuses it
+    # the driver's heartbeat from 0 s, its first command at 2 s (a slow controller start):
+    # the devices' watchdog until then is no trip, one after it is
+    (tmp_path / "g").mkdir()
+    beat = [(0.1 * i, enc.encode_heartbeat("active")) for i in range(40)]
+    late = [(2.0 + 0.1 * i, enc.encode_esc_command(1000.0, True)) for i in range(20)]
+    st = [(0.1 * i, enc.encode_esc_status(900.0, 1.0, 24.0, 25.0, watchdog=i < 25))
+          for i in range(1, 40)]
+    assert _no_spurious_watchdog(_evidence(tmp_path / "g", beat + late, statuses=st), []).ok
+    st[33] = (3.4, enc.encode_esc_status(900.0, 1.0, 24.0, 25.0, watchdog=True))
+    c = _no_spurious_watchdog(_evidence(tmp_path / "g", beat + late, statuses=st), [])
+    assert not c.ok and "1 device statuses" in c.evidence
 
 
 def test_a_fault_that_could_not_be_injected_fails_the_run(tmp_path):
@@ -443,6 +454,7 @@ def _restart_resumes_tracking(run_dir):
     s = json.loads((run_dir / "summary.json").read_text())
     (r,), (kill,) = s["restarts"], s["faults"]
     assert r["node"] == "controller" and r["n"] == 1 and r["pid"] != r["old_pid"]
+    assert r["standby"]  # the launcher's standby process took over: no cold start
     assert r["t_restart_unix"] - kill["t_unix"] <= 2.0
     assert s["node_counters"]["controller"]["joined_mid_run"] == 1
     t_join = s["node_stats"]["controller"]["joined_at_k"] * 0.1

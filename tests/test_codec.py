@@ -408,6 +408,23 @@ def test_repeated_frame_is_rejected_as_bad_counter() -> None:
     _only(dec.counters, accepted=2, bad_counter=1)
 
 
+def test_a_repeated_counter_with_other_bytes_is_counted_and_flagged_as_a_clash() -> None:
+    """Two senders on one id whose counters run together: the second frame with the first's
+    counter but other bytes is a repeat (rejected) and a ``counter_clash``, flagged in
+    ``clashed`` for the consumer (a forger one frame ahead of a device silences it here);
+    the same frame again is only a repeat."""
+    dev, forger, dec = FrameEncoder(), FrameEncoder(), FrameDecoder()
+    lie = forger.encode_esc_status(387.3, 1.0, 24.0, 25.0)
+    own = dev.encode_esc_status(1360.0, 1.0, 24.0, 25.0)
+    assert lie[1][6] >> 4 == own[1][6] >> 4  # the same counter value
+    assert dec.decode(*lie, 0.0).signals["RPM"] == pytest.approx(387.3)
+    assert not dec.clashed
+    assert dec.decode(*own, 0.0) is None and dec.clashed
+    _only(dec.counters, accepted=1, bad_counter=1, counter_clash=1)
+    assert dec.decode(*lie, 0.01) is None and not dec.clashed  # the same frame again
+    _only(dec.counters, accepted=1, bad_counter=2, counter_clash=1)
+
+
 def test_counter_is_tracked_per_id() -> None:
     enc, dec = FrameEncoder(), FrameDecoder()
     # FIN1 and FIN2 both start at counter 0: not a repeat of each other

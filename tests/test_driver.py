@@ -752,6 +752,46 @@ def test_stop_ramps_every_output_to_neutral_through_the_limiter_and_refuses_comm
     assert 2.3 <= t <= 2.6  # 1200 rpm at 500 rpm/s
 
 
+def test_leaving_neutral_the_thruster_ramps_from_where_the_esc_is_not_from_the_setpoint():
+    """The controller lost: the driver ramps its setpoint down faster than the ESC's shaft
+    slows (the ESC lags). A restarted controller's first command ramps from the speed the
+    ESC reports, not from the ramped-down setpoint (a bumpless return); with no fresh status
+    (older than status_timeout) from the setpoint, as before."""
+    for fresh in (True, False):
+        enc = FrameEncoder()
+        cfg = DriverConfig(thruster=ThrusterLimits(ndot_max=500.0))
+        drv = ActuatorDriver(cfg, initial=(1300.0, 0.0, 0.0))
+        t = 0.0
+        while t < 1.0 - 1e-9:  # flying at 1,300 rpm, the ESC reporting it at 50 Hz
+            drv.command(t, 1300.0, 0.0, 0.0)
+            drv.poll(t)
+            for k in range(5):
+                for fid, data in status_frames(enc, rpm=1300.0):
+                    drv.on_frame(t + 0.02 * k, fid, data)
+            t = round(t + 0.1, 9)
+        # the commands stop; the watchdog ramps the setpoint at 500 rpm/s, the ESC lags
+        esc = 1300.0
+        while t < 3.0 - 1e-9:
+            drv.poll(t)
+            esc = max(esc - 250.0 * 0.1, 0.0)  # the shaft slows at half the ramp
+            if fresh or t < 2.0:
+                for fid, data in status_frames(enc, rpm=esc):
+                    drv.on_frame(t, fid, data)
+            t = round(t + 0.1, 9)
+        assert drv.state is DriverState.NEUTRAL_WATCHDOG
+        setpoint = drv.outputs[0]
+        r = drv.command(t, 1300.0, 0.0, 0.0)
+        # out of neutral (a device gone stale is a fault, reported)
+        assert r.accepted and drv.state is (DriverState.ACTIVE if fresh else DriverState.FAULT)
+        if fresh:  # from the ESC's 825 rpm, +50 in 0.1 s: not from the setpoint's ~450
+            assert setpoint < esc - 300.0
+            assert r.n == pytest.approx(esc + 50.0, abs=RPM_RES)
+            assert drv.counters["watchdog.resumed_from_status"] == 1
+        else:
+            assert r.n == pytest.approx(setpoint + 50.0, abs=RPM_RES)
+            assert drv.counters["watchdog.resumed_from_status"] == 0
+
+
 def test_after_a_stall_the_limiter_ramps_from_the_devices_safe_output():
     """SIGSTOP of the driver: the ESC's own watchdog stopped the propeller meanwhile. The
     neutral that follows, and the next command, ramp from 0 rpm — not from the 1,300 rpm the

@@ -93,3 +93,159 @@ def test_a_hang_is_counted_from_the_first_input_not_answered(tmp_path):
                              "plant/truth": 20.0, "driver/applied": 20.0,
                              "devices/diag": 20.0})
     assert not sup2.reports["controller"].failed
+
+
+def test_an_input_answered_by_its_step_is_answered_whatever_order_they_arrived_in(tmp_path):
+    """The launcher hears two nodes over two links: the controller's command k = 82 landed
+    before the plant's nav 82 (by 1 ms), then the plant waited 2 s for a restarting driver
+    and sent nav 83. The controller is not hung (nav 82 was answered: its step is there);
+    it is once it leaves nav 83 unanswered past its limit."""
+    sup = _supervisor(tmp_path)
+    sup.procs = {n: _Alive() for n in sup.reports}
+    limit = sup._limit("controller/command")
+    seen = {"controller/command": 10.095, "plant/nav": 10.096, "plant/truth": 10.096,
+            "driver/applied": 10.0, "devices/diag": 10.0}
+    kseen = {"controller/command": 82, "plant/nav": 82}
+    sup._check_hangs(11.0, seen, kseen)  # the plant waits: nothing is unanswered
+    seen.update({"plant/nav": 12.096, "plant/truth": 12.096, "devices/diag": 12.0})
+    kseen["plant/nav"] = 83
+    sup._check_hangs(12.1, seen, kseen)
+    assert not sup.reports["controller"].failed  # before: hung, 2 s "since nav 82"
+    seen.update({"plant/truth": 12.2 + limit, "devices/diag": 12.2 + limit,
+                 "driver/applied": 12.2 + limit, "plant/nav": 12.096 + limit - 0.01})
+    sup._check_hangs(12.2 + limit, seen, kseen)
+    assert sup.reports["controller"].failed == "hung"
+
+
+def test_a_node_started_to_wait_for_the_recorder_publishes_nothing_before_its_link(tmp_path,
+                                                                                   procs):
+    """A node the launcher restarts (``--wait-recorder``) sends its first message only once
+    the launcher's recorder is linked to it: peer links are direct, and what it sent to the
+    other nodes before would be missing from the recording (the chaos soak met a restarted
+    driver's feedback used by the plant and never recorded). A driver hearing an ESC's
+    statuses publishes feedback at 50 Hz; with the flag, none before the recorder's token."""
+    import threading
+
+    from drivers.codec import FrameEncoder
+    from hil.params.client import ParamClient
+    from hil.results.rundir import write_scenario
+    from hil.rig.node import RECORDER
+    from hil.testing import isolated_rig, wait_for
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.config import BusConfig
+    from hil.transport.participant import Participant
+    from hil.transport.topics import alive_key
+
+    scn = load_scenario("figure8", {"rig": {**isolated_rig(tmp_path.name), "clock": "wall"}})
+    f = write_scenario(tmp_path, scn.raw)
+    stop, sent = threading.Event(), [0]
+
+    def esc() -> None:  # an ESC reporting at 50 Hz
+        enc = FrameEncoder()
+        with open_bus(BusConfig.from_dict({**scn.rig.can, "pace": False})) as bus:
+            while not stop.wait(0.02):
+                bus.send(*enc.encode_esc_status(0.0, 0.1, 24.0, 25.0))
+                sent[0] += 1
+
+    def params(pc: ParamClient) -> dict | None:
+        try:
+            return pc.get("driver")
+        except Exception:  # not up yet
+            return None
+
+    th = threading.Thread(target=esc, daemon=True)
+    th.start()
+    try:
+        with Participant("launcher", scn.rig) as obs:
+            fbs: list = []
+            obs.subscribe("driver", "feedback", fbs.append)
+            procs.hil("node", "driver", str(f), "--run-dir", str(tmp_path), "--wait-recorder",
+                      log=tmp_path / "driver.log")
+            with ParamClient(scn.rig) as pc:  # its session is open and its services answer
+                assert "driver" in wait_for(lambda: params(pc), 60.0, "its parameters")
+            wait_for(lambda: "driver" in obs.alive_nodes(0.5), 60.0, "the driver alive")
+            n0 = sent[0]  # 25 statuses more on its bus: without the wait, 25 feedbacks
+            wait_for(lambda: sent[0] >= n0 + 25, 60.0, "25 more ESC statuses sent")
+            assert fbs == []
+            token = obs.session.liveliness().declare_token(alive_key(scn.rig.vehicle,
+                                                                     RECORDER))
+            try:
+                wait_for(lambda: fbs, 60.0, "the driver's first feedback after the recorder")
+            finally:
+                token.undeclare()
+    finally:
+        stop.set()
+        th.join(timeout=5)
+
+
+def test_a_node_that_does_not_stop_leaves_its_threads_stacks_in_its_log(tmp_path, procs):
+    """A node writes every thread's stack to its log on SIGUSR1 and runs on; the launcher
+    sends it to a node that did not exit within its grace, before SIGKILL (a node stuck in a
+    native call never runs its Python SIGTERM handler: the dump says where it is)."""
+    import signal
+    import subprocess
+    import sys
+
+    from hil.results.rundir import write_scenario
+    from hil.rig.supervisor import _reap
+    from hil.testing import isolated_rig, wait_for
+    from hil.transport.participant import Participant
+
+    scn = load_scenario("figure8", {"rig": {**isolated_rig(tmp_path.name), "clock": "wall"}})
+    f = write_scenario(tmp_path, scn.raw)
+    log = tmp_path / "devices.log"
+    p = procs.hil("node", "devices", str(f), "--run-dir", str(tmp_path), log=log)
+    with Participant("launcher", scn.rig) as obs:
+        wait_for(lambda: "devices" in obs.alive_nodes(0.5), 60.0, "the devices alive")
+    p.send_signal(signal.SIGUSR1)
+    # the main thread's stack, down to the lifecycle's loop (the dump is written as it goes)
+    wait_for(lambda: "in _spin" in log.read_text(errors="replace"), 60.0, "the stack dump")
+    assert "Thread 0x" in log.read_text(errors="replace") and p.poll() is None
+    # a process that ignores SIGTERM: the dump, then SIGKILL
+    code = ("import faulthandler, signal, time\n"
+            "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
+            "faulthandler.register(signal.SIGUSR1, all_threads=True)\n"
+            "print('up', flush=True)\n"
+            "def stuck():\n    time.sleep(600)\n"
+            "stuck()\n")
+    stuck_log = tmp_path / "stuck.log"
+    with open(stuck_log, "wb") as out:
+        q = subprocess.Popen([sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT)
+    wait_for(lambda: "up" in stuck_log.read_text(), 60.0, "the stuck process up")
+    q.terminate()
+    _reap([q], 0.2)
+    assert q.returncode == -signal.SIGKILL
+    assert 'in stuck' in stuck_log.read_text()
+
+
+def test_a_standby_node_runs_only_when_told_and_a_restart_takes_it(tmp_path, procs):
+    """``hil node NAME --standby`` loads everything, then waits: closed without "go" it ends
+    having never run (no final diag); told "go" it is the node. The launcher keeps one for
+    each node it may restart and a restart takes it (``restarts[].standby``)."""
+    import subprocess
+
+    from hil.results.rundir import write_scenario
+    from hil.testing import isolated_rig, wait_for
+    from hil.transport.participant import Participant
+
+    scn = load_scenario("figure8", {"rig": {**isolated_rig(tmp_path.name), "clock": "wall"}})
+    f = write_scenario(tmp_path, scn.raw)
+    idle = procs.hil("node", "devices", str(f), "--run-dir", str(tmp_path / "a"), "--standby",
+                     stdin=subprocess.PIPE)
+    idle.stdin.close()
+    assert idle.wait(timeout=60) == 0
+    assert not (tmp_path / "a" / "devices-diag.json").exists()
+    told = procs.hil("node", "devices", str(f), "--run-dir", str(tmp_path / "b"), "--standby",
+                     stdin=subprocess.PIPE)
+    with Participant("launcher", scn.rig) as obs:
+        told.stdin.write(b"go\n")
+        told.stdin.close()
+        wait_for(lambda: "devices" in obs.alive_nodes(0.5), 60.0, "the standby running")
+    told.terminate()
+    assert told.wait(timeout=60) == 0 and (tmp_path / "b" / "devices-diag.json").exists()
+    # the launcher's: one per node it may restart, none for the others
+    sup = _supervisor(tmp_path, restart={"controller": "on-failure"})
+    assert sup._may_restart() == ["controller"]
+    sup2 = Supervisor(load_scenario("figure8", {"run": {"mode": "launch"}, "fault": [
+        {"t": 1.0, "kind": "restart", "node": "driver"}]}), tmp_path / "r2", progress=False)
+    assert sup2._may_restart() == ["driver"]

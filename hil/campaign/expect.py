@@ -552,9 +552,13 @@ def _no_spurious_watchdog(ev: Evidence, faults: list[dict]) -> Check:
     if excuse:
         return Check("no_spurious_watchdog", True, "a fault hit the driver, the devices, "
                      "the bus or the bus's master: their watchdogs may fire")
-    if not ev.tx:
-        return Check("no_spurious_watchdog", False, "the driver sent nothing")
-    t0, t1 = ev.tx[0][0], ev.tx[-1][0]  # while the driver was commanding
+    # while the driver was commanding: from its first command frame (its heartbeat starts
+    # as it opens the bus, before the controller's first command; a device that has never
+    # been commanded reports its watchdog, rightly), to its last frame
+    cmds = [t for t, name, _ in ev.tx if name.endswith("_Command")]
+    if not cmds:
+        return Check("no_spurious_watchdog", False, "the driver sent no command")
+    t0, t1 = cmds[0], ev.tx[-1][0]
     trips = [(t, name) for t, name, sig in ev.rec.status
              if t0 + 1.0 < t <= t1 and sig.get("Fault_Watchdog")]
     return Check("no_spurious_watchdog", not trips,

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from hil.cli.common import (
     Parser,
@@ -120,17 +121,21 @@ def _cmd_node(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir) if args.run_dir else None
     if run_dir:
         run_dir.mkdir(parents=True, exist_ok=True)
+    run: Any
     if args.node == "plant":
-        from hil.rig.plant import run_plant
-        return run_plant(scn, run_dir, args.duration, wait_recorder=args.wait_recorder)
-    if args.node == "controller":
-        from hil.rig.controller import run_controller
-        return run_controller(scn, run_dir, args.duration)
-    if args.node == "driver":
-        from hil.rig.driver import run_driver
-        return run_driver(scn, run_dir, args.duration)
-    from hil.rig.devices import run_devices
-    return run_devices(scn, run_dir, args.duration)
+        from hil.rig.plant import run_plant as run
+    elif args.node == "controller":
+        from hil.rig.controller import run_controller as run
+    elif args.node == "driver":
+        from hil.rig.driver import run_driver as run
+    else:
+        from hil.rig.devices import run_devices as run
+    if args.standby:  # everything imported (zenoh too): wait to be told to run
+        import zenoh  # noqa: F401
+
+        if sys.stdin.readline().strip() != "go":
+            return 0  # the launcher ended (or closed our stdin) without needing us
+    return run(scn, run_dir, args.duration, wait_recorder=args.wait_recorder)
 
 
 def _cmd_launch(args: argparse.Namespace) -> int:
@@ -210,8 +215,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", help="directory for this node's logs, capture and counters")
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     _add_zenoh_arguments(p)
+    p.add_argument("--standby", action="store_true",
+                   help="load everything, then run only when a line 'go' comes on stdin "
+                        "(hil launch keeps one ready for a node it may restart)")
     p.add_argument("--wait-recorder", action="store_true",
-                   help="plant: start only once a recorder (hil launch) subscribes")
+                   help="publish nothing before a recorder (hil launch) is linked to this "
+                        "process (the launcher asks it of the plant and of a restarted node)")
     p.set_defaults(func=_cmd_node)
 
     p = sub.add_parser("launch", help="run the four-process rig over Zenoh and CAN")

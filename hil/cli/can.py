@@ -108,7 +108,11 @@ class _Annotator:
             reason = next((k for k in changed if k in _REASONS), "rejected")
             tally[reason] += 1
             name = self.name(f)
-            return f"{name + ' ' if name != '-' else ''}REJECT {reason}"
+            clash = ""
+            if "counter_clash" in changed:  # the last one's counter, other bytes
+                tally["counter_clash"] += 1
+                clash = " (counter clash: other bytes, a second sender)"
+            return f"{name + ' ' if name != '-' else ''}REJECT {reason}{clash}"
         tally["accepted"] += 1
         msg = self.db.get_message_by_name(dec.name)
         parts = [dec.name]
@@ -126,6 +130,8 @@ class _Annotator:
             rejects = ", ".join(f"{k} {t[k]}" for k in (*_REASONS, "rejected") if t[k])
             if t["counter_gap"]:
                 rejects += (", " if rejects else "") + f"(counter gaps {t['counter_gap']})"
+            if t["counter_clash"]:
+                rejects += f" (of them clashes {t['counter_clash']})"
             idt = f"{ident:08X}" if ext else f"{ident:03X}"
             name = self.name(Frame(0.0, ident, b"", ext))
             lines.append(f"{idt:>8}  {name:<18} {t['frames']:>7} {t['accepted']:>8}  "

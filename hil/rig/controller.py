@@ -30,14 +30,24 @@ _MEAS = Measurement._fields
 _DIAG = ("ex", "ey", "ez", "h_u", "h_q", "h_r", "hf_u", "hf_q", "hf_r", "tau_u", "tau_q", "tau_r")
 
 
+# samples a restarted controller passes up while it waits for the driver's first feedback
+# (at 50 Hz in a wall run, every step in lockstep): then it joins from 0 if none came
+JOIN_WAIT_SAMPLES = 5
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 class ControllerNode(RigNode):
     """The step runs in whichever callback completes its inputs (nav, and in lockstep the
     driver's ``applied`` for the previous step), under ``lock``; no callback waits."""
 
     name = "controller"
 
-    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
-        super().__init__(scn, run_dir, duration)
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                 wait_recorder: bool = False):
+        super().__init__(scn, run_dir, duration, wait_recorder)
         self.cp: ControllerParams = scn.controller
         self.ref = scn.reference
         _, act0 = initial_state(scn, self.ref.desired(0.0))
@@ -50,6 +60,7 @@ class ControllerNode(RigNode):
         self.applied_k = -1
         self.last_k = -1  # the last step taken
         self.feedback: dict[str, Any] | None = None  # the driver's latest measured actuators
+        self.join_waits = 0  # samples passed up by a joining controller waiting for feedback
         self.steps = 0
         # wall clock: nav published -> its command published
         self.reaction = Samples(lo=LATENCY_MIN, hi=LATENCY_MAX)
@@ -127,7 +138,16 @@ class ControllerNode(RigNode):
         self.nav = None
         k = nav["k"]
         if self.last_k < 0 and k > 0:  # joined a run under way (restarted): the TDE memory
-            self._join(k)  # starts from the actuators as they are, not from the scenario's t=0
+            # starts from the actuators as they are, not from the scenario's t=0 — once they
+            # are known: the nav subscription may match before the feedback's does, and a
+            # memory from 0 rpm commands the thruster down from where it is (a few samples
+            # passed up cost less than that)
+            fb = self.feedback
+            if (fb is None or not _finite(fb.get("n"))) and self.join_waits < JOIN_WAIT_SAMPLES:
+                self.join_waits += 1
+                self.node.count("join_waits_feedback")
+                return
+            self._join(k)
         self.apply_scheduled(nav["t"])
         meas = Measurement(*(nav[f] for f in _MEAS))
         applied = self.applied if self.applied_k == self.last_k >= 0 else None
@@ -143,7 +163,7 @@ class ControllerNode(RigNode):
     def _join(self, k: int) -> None:
         fb = self.feedback or {}
         act = [fb.get(f) for f in ("n", "delta_s", "delta_r")]
-        act = [v if isinstance(v, float) and math.isfinite(v) else 0.0 for v in act]
+        act = [v if _finite(v) else 0.0 for v in act]
         self.mem = initial_memory(self.cp, n0=act[0], delta_s0=act[1], delta_r0=act[2])
         self.node.count("joined_mid_run")
         self.node.stats["joined_at_k"] = k
@@ -160,5 +180,6 @@ class ControllerNode(RigNode):
         self.node.stats.update(self.reaction.percentiles("reaction_nav_to_command_s"))
 
 
-def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
-    return ControllerNode(scn, run_dir, duration).run()
+def run_controller(scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                   wait_recorder: bool = False) -> int:
+    return ControllerNode(scn, run_dir, duration, wait_recorder).run()

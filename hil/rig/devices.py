@@ -27,8 +27,9 @@ DRAIN_MAX = 2000  # frames taken in one pass (~0.25 s of a 1 Mbit/s bus): the st
 class DevicesNode(RigNode):
     name = "devices"
 
-    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
-        super().__init__(scn, run_dir, duration)
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                 wait_recorder: bool = False):
+        super().__init__(scn, run_dir, duration, wait_recorder)
         _, act0 = initial_state(scn, scn.reference.desired(0.0))
         self.bank = DeviceBank(device_config(scn), seed=scn.seed,
                                t0=0.0 if self.lockstep else None, initial=act0,
@@ -170,5 +171,6 @@ class DevicesNode(RigNode):
             self.bus.close()
 
 
-def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
-    return DevicesNode(scn, run_dir, duration).run()
+def run_devices(scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                wait_recorder: bool = False) -> int:
+    return DevicesNode(scn, run_dir, duration, wait_recorder).run()

@@ -51,8 +51,9 @@ STOP_BUDGET_ORPHAN = 1.5  # s of neutral ramp when the supervisor is gone (the n
 class DriverNode(RigNode):
     name = "driver"
 
-    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
-        super().__init__(scn, run_dir, duration)
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                 wait_recorder: bool = False):
+        super().__init__(scn, run_dir, duration, wait_recorder)
         self.cfg, self.jit = driver_config(scn)
         _, act0 = initial_state(scn, scn.reference.desired(0.0))
         # lockstep: the heartbeat is the devices' end-of-step mark, so it must not be delayed
@@ -413,5 +414,6 @@ class Lockstep:
             return self.tick is not None and not self.tick["stop"]
 
 
-def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None) -> int:
-    return DriverNode(scn, run_dir, duration).run()
+def run_driver(scn: Any, run_dir: Path | None = None, duration: float | None = None,
+               wait_recorder: bool = False) -> int:
+    return DriverNode(scn, run_dir, duration, wait_recorder).run()

@@ -20,8 +20,10 @@ limit and the stop signals, and writes the final counters to ``<run_dir>/<node>-
 from __future__ import annotations
 
 import abc
+import faulthandler
 import json
 import os
+import signal
 import threading
 import time
 from pathlib import Path
@@ -35,11 +37,14 @@ from hil.transport.auth import key_from_env
 from hil.transport.messages import json_safe
 from hil.transport.participant import Participant
 
-__all__ = ["RigNode", "DIAG_PERIOD", "SUPERVISOR_ENV", "SUPERVISOR_POLL"]
+__all__ = ["RigNode", "DIAG_PERIOD", "SUPERVISOR_ENV", "SUPERVISOR_POLL", "RECORDER",
+           "START_TIMEOUT"]
 
 DIAG_PERIOD = 1.0  # s of wall time between two diag messages
 SUPERVISOR_ENV = "HIL_SUPERVISOR_PID"  # set by hil launch for the nodes it starts
 SUPERVISOR_POLL = 0.1  # s between two looks at the supervisor
+RECORDER = "recorder"  # the launcher's liveliness name once it is linked to every node
+START_TIMEOUT = 20.0  # s a node waits for its peers (or the recorder) before it gives up
 
 
 class RigNode(abc.ABC):
@@ -49,8 +54,14 @@ class RigNode(abc.ABC):
     name: ClassVar[str]
     diag_period: ClassVar[float | None] = DIAG_PERIOD  # None: the node publishes its own
 
-    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None):
+    def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
+                 wait_recorder: bool = False):
+        """``wait_recorder``: publish nothing before the launcher's recorder is linked to
+        this process (its ``recorder`` liveliness token: peer links are direct, and what a
+        node sends before its link to the launcher is up reaches the other nodes unrecorded
+        — the plant at the start, a node the launcher restarted)."""
         self.scn = scn
+        self.wait_recorder = wait_recorder
         self.rig = scn.rig
         self.run_dir = Path(run_dir) if run_dir else None
         self.duration = duration  # s of wall time, None: until the scenario's end or a signal
@@ -131,6 +142,11 @@ class RigNode(abc.ABC):
     # -- the lifecycle ----------------------------------------------------------------------
     def run(self) -> int:
         """The process: configure, activate, spin until done, deactivate, final diag, close."""
+        # SIGUSR1 writes every thread's stack to stderr (the node's log), from the C signal
+        # handler: it works where a Python handler cannot run (a thread stuck in a native
+        # call); the launcher sends it to a node that did not stop in time, before SIGKILL
+        if hasattr(signal, "SIGUSR1") and threading.current_thread() is threading.main_thread():
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
         try:
             self.configure()
             with Participant(self.name, self.rig, auth_key=key_from_env()) as node:
@@ -164,11 +180,23 @@ class RigNode(abc.ABC):
                 self.node.state = "supervisor_lost"
                 stop.set()
 
+    def _await_recorder(self) -> bool:
+        end = time.monotonic() + START_TIMEOUT
+        while not self.node.stop.is_set() and time.monotonic() < end:
+            if RECORDER in self.node.alive_nodes(1.0):
+                return True
+            self.node.stop.wait(0.05)
+        return False
+
     def _spin(self) -> int:
         node = self.node
         if self.supervisor_pid:
             threading.Thread(target=self._watch_supervisor, name=f"{self.name}-supervisor",
                              daemon=True).start()
+        if self.wait_recorder and not self._await_recorder():
+            node.count("recorder_not_seen")
+            node.state = "fault"
+            return 3
         rc = self.activate()
         if rc is not None:
             node.state = "fault"

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.params.declarations import ParamTable, plant_table
-from hil.rig.node import RigNode
+from hil.rig.node import START_TIMEOUT, RigNode
 from hil.runtime import RigClock
 from hil.scenario.faults import sensor_outages
 from hil.scenario.initial import initial_state
@@ -47,14 +47,12 @@ class PlantNode(RigNode):
     diag_period = None  # a diag every DIAG_STEPS steps, with the step's time
 
     def __init__(self, scn: Any, run_dir: Path | None = None, duration: float | None = None,
-                 wait_for: tuple[str, ...] = PEERS, start_timeout: float = 20.0,
+                 wait_for: tuple[str, ...] = PEERS, start_timeout: float = START_TIMEOUT,
                  wait_recorder: bool = False):
-        """``wait_recorder``: also wait for the launcher's recorder — its ``recorder``
-        liveliness token, declared once it is linked to every node — so the recording starts
-        with step 0 of every topic."""
-        super().__init__(scn, run_dir, None)
-        self.wait_for, self.start_timeout, self.wait_recorder = wait_for, start_timeout, \
-            wait_recorder
+        """``wait_recorder``: also wait for the launcher's recorder (:class:`RigNode`) and
+        its subscription to ``truth``, so the recording starts with step 0 of every topic."""
+        super().__init__(scn, run_dir, None, wait_recorder)
+        self.wait_for, self.start_timeout = wait_for, start_timeout
         sim_duration = scn.duration if duration is None else min(duration, scn.duration)
         self.K = int(math.floor(sim_duration / self.period + 1e-9)) + 1  # steps to publish
         self.ref = scn.reference
@@ -100,7 +98,7 @@ class PlantNode(RigNode):
 
     def activate(self) -> int | None:
         self.node.subscribe("driver", "feedback", self.on_feedback)
-        if not self._wait_peers(("recorder",) if self.wait_recorder else ()) or (
+        if not self._wait_peers() or (
                 self.wait_recorder and not self.node.wait_matching("plant", "truth",
                                                                    self.start_timeout)):
             return 3
@@ -108,12 +106,12 @@ class PlantNode(RigNode):
         self.t0_wall = time.monotonic()
         return None
 
-    def _wait_peers(self, extra: tuple[str, ...] = ()) -> bool:
-        """Wait until the other nodes' liveliness tokens (and ``extra`` ones) are up and our
-        topics have subscribers (a put right after the other side subscribed is lost)."""
+    def _wait_peers(self) -> bool:
+        """Wait until the other nodes' liveliness tokens are up and our topics have
+        subscribers (a put right after the other side subscribed is lost)."""
         node = self.node
         end = time.monotonic() + self.start_timeout
-        need = set(self.wait_for) | set(extra)
+        need = set(self.wait_for)
         while time.monotonic() < end and not node.stop.is_set():
             if need <= node.alive_nodes(1.0):
                 break

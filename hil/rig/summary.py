@@ -92,6 +92,7 @@ class Collector:
         self.faults: list[dict] = []  # faults the launcher injected (launcher/fault)
         self.rejected: dict[str, int] = {}  # "node: topic (reason)" -> messages it refused
         self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
+        self.last_k: dict[str, int] = {}  # topic label -> highest step number seen
         self.clock_stop = False
         self.last_t = 0.0
         self.last_err = (math.nan, math.nan, math.nan)
@@ -104,7 +105,11 @@ class Collector:
     def ingest(self, t: Topic, msg: dict[str, Any], now: float) -> None:
         if self.closed:  # a late message after the summary: nothing to add it to
             return
-        self.last_seen[f"{t.node}/{t.name}"] = now
+        label = f"{t.node}/{t.name}"
+        self.last_seen[label] = now
+        k = msg.get("k")
+        if type(k) is int and k > self.last_k.get(label, -1):
+            self.last_k[label] = k
         m = t.message
         spool = self.steps.get(m)
         if spool is not None:

@@ -23,7 +23,7 @@ from typing import Any
 
 from hil.results.rundir import final_diag_path, write_scenario, write_summary
 from hil.rig.faults import FaultInjector
-from hil.rig.node import SUPERVISOR_ENV
+from hil.rig.node import RECORDER, SUPERVISOR_ENV
 from hil.rig.plant import LOCKSTEP_TIMEOUT
 from hil.rig.recorder import McapRecorder
 from hil.rig.summary import Collector, build_summary
@@ -39,7 +39,6 @@ __all__ = ["launch", "Supervisor", "LaunchResult", "NODE_ORDER"]
 
 NODE_ORDER = ("devices", "driver", "controller", "plant")  # the plant waits for the others
 FOREIGN = "foreign/"  # recording topic prefix of a message on a rig key the rig did not sign
-RECORDER = "recorder"  # the launcher's liveliness name once it is linked to every node
 # A node hangs when its output topic goes silent while its input still flows (a node whose
 # input stopped is waiting, not hung). Each rule pairs an output with the input it answers,
 # so a node is never blamed for a dead neighbour: the driver answers every command with
@@ -82,6 +81,7 @@ class LaunchResult:
 HANG_PERIODS = 10  # a node whose main topic is silent for 10 of its periods hangs (>= 1 s)
 FAILURE_GRACE = 3.0  # s the run goes on after a node failed, so the failsafe is recorded
 STOP_GRACE = 5.0  # s a node has to exit after SIGTERM before it is killed
+DUMP_WAIT = 0.5  # s for a node that did not stop to write its threads' stacks (SIGUSR1)
 RESTART_STARTUP = 5.0  # s a restarted node has to speak before its silence is a hang
 # s a restarted node must run before it fails for its back-off to start again from [rig.restart]
 # backoff (a node that keeps failing at once waits twice as long each time; one that ran well
@@ -112,6 +112,8 @@ class Supervisor:
         self.lock = threading.Lock()
         self.lively: dict[str, bool] = {}
         self.procs: dict[str, subprocess.Popen] = {}
+        self.standby: dict[str, subprocess.Popen] = {}  # node -> its next restart, waiting
+        self.standby_due: dict[str, float] = {}  # node -> when its next standby starts
         self.finished = threading.Event()
         self.to_disk: queue.SimpleQueue = queue.SimpleQueue()
         self.t_launch = time.monotonic()
@@ -248,7 +250,8 @@ class Supervisor:
                     injector.finish()
                     self.fault_errors = injector.errors
                     self.fault_sent = sorted(injector.sent, key=lambda r: r["t"])
-                _stop_all(self.procs, self.stop_ramp + 1.0)
+                _stop_all({**self.procs, **{f"{n}-standby": p for n, p in
+                                            self.standby.items()}}, self.stop_ramp + 1.0)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
                         self.reports[name].returncode = p.returncode
@@ -324,21 +327,77 @@ class Supervisor:
         self.scen_file = scen_file
         for name in NODE_ORDER:
             self._start_node(name, scen_file)
+        for name in self._may_restart():
+            self._start_standby(name)
 
-    def _start_node(self, name: str, scen_file: Path, append_log: bool = False) -> None:
-        log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
-        self.procs[name] = subprocess.Popen(
-            [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
-             "--run-dir", str(self.run_dir)] + (["--wait-recorder"] if name == "plant"
-                                                else []),
-            stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
-        log.close()
+    def _may_restart(self) -> list[str]:
+        """The nodes this run may start again: [rig.restart] on-failure, or a restart fault."""
+        faulted = {f.node for f in getattr(self.scn, "faults", ()) if f.kind == "restart"}
+        return [n for n in NODE_ORDER if n != "plant" and (
+            self.rig.restart_of(n).policy == "on-failure" or n in faulted)]
+
+    def _node_argv(self, name: str, scen_file: Path, wait_recorder: bool) -> list[str]:
+        # the plant's first step, and a restarted node's first message, wait for the
+        # recorder's link to it: what a node sends before is not recorded
+        return [sys.executable, "-m", "hil.cli", "node", name, str(scen_file),
+                "--run-dir", str(self.run_dir)] + (["--wait-recorder"] if wait_recorder else [])
+
+    def _start_standby(self, name: str) -> None:
+        """A process for the next restart of ``name``, its imports done (a second of CPU
+        here, two with the other core busy), waiting for "go" on its stdin (``hil node
+        --standby``): a restart then costs the node's session set-up, not a cold start.
+        It writes to the node's log only once it runs."""
+        if self.finished.is_set():
+            return
+        log = open(self.run_dir / f"{name}.log", "ab")
+        try:
+            self.standby[name] = subprocess.Popen(
+                self._node_argv(name, self.scen_file, True) + ["--standby"],
+                stdin=subprocess.PIPE, stdout=log, stderr=subprocess.STDOUT, env=self.env,
+                start_new_session=True)
+        finally:
+            log.close()
+
+    def _take_standby(self, name: str) -> subprocess.Popen | None:
+        """The standby of ``name``, told to run (None: there is none, or it died)."""
+        p = self.standby.pop(name, None)
+        if p is None:
+            return None
+        try:
+            assert p.stdin is not None
+            p.stdin.write(b"go\n")
+            p.stdin.close()
+        except (OSError, ValueError):
+            _terminate([p])
+            _reap([p], STOP_GRACE)
+            return None
+        if p.poll() is not None:
+            return None
+        return p
+
+    def _start_node(self, name: str, scen_file: Path, append_log: bool = False) -> bool:
+        """Start ``name`` (``append_log``: again, after a failure or a restart fault) — from
+        its standby if it has one ready. Returns whether it had."""
+        p = self._take_standby(name) if append_log else None
+        if p is not None:
+            self.procs[name] = p
+            # the next one once this one has had its start (its imports would slow it)
+            self.standby_due[name] = time.monotonic() + RESTART_STARTUP
+        else:
+            log = open(self.run_dir / f"{name}.log", "ab" if append_log else "wb")
+            self.procs[name] = subprocess.Popen(
+                self._node_argv(name, scen_file, name == "plant" or append_log),
+                stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
+            log.close()
+            if append_log and name in self._may_restart():
+                self.standby_due[name] = time.monotonic() + RESTART_STARTUP
         self.reports[name].pid = self.procs[name].pid
         self.reports[name].t_start = time.monotonic()
         if len(self.procs) == len(NODE_ORDER):  # all four (at the start, and on a restart)
             tmp = self.run_dir / "pids.json.tmp"
             tmp.write_text(json.dumps({n: p.pid for n, p in self.procs.items()}))
             os.replace(tmp, self.run_dir / "pids.json")  # readers never see half of it
+        return p is not None
 
     def _supervise(self, stop: threading.Event) -> None:
         """Until the end of the scenario, a signal, a start-up timeout or ``failure_grace`` after
@@ -351,13 +410,18 @@ class Supervisor:
             now = time.monotonic()
             self._poll_exits()
             with self.lock:
-                seen = dict(col.last_seen)
+                seen, kseen = dict(col.last_seen), dict(col.last_k)
                 if col.started:
                     started = True
                 done = col.clock_stop
             if started and not done:
-                self._check_hangs(now, seen)
+                self._check_hangs(now, seen, kseen)
                 self._restart_failed(now)
+                for name, due in list(self.standby_due.items()):
+                    if now >= due:
+                        del self.standby_due[name]
+                        with self.lock:
+                            self._start_standby(name)
             if reports["plant"].returncode == 0 or done:
                 if reports["plant"].returncode is None:
                     try:
@@ -419,8 +483,8 @@ class Supervisor:
                               "t_restart_s": now - self.t_launch,
                               "t_restart_unix": time.time(), "old_pid": r.pid, **extra})
         self.hang_grace[r.name] = now + RESTART_STARTUP  # its silence so far: no hang
-        self._start_node(r.name, self.scen_file, append_log=True)
-        self.restarts[-1]["pid"] = r.pid
+        standby = self._start_node(r.name, self.scen_file, append_log=True)
+        self.restarts[-1].update(pid=r.pid, standby=standby)
 
     def restart_node(self, name: str, why: str) -> None:
         """Stop ``name`` as at the end of a run (SIGTERM; the driver ramps to neutral first)
@@ -461,10 +525,15 @@ class Supervisor:
                         and not r.failed:
                     self._fail(r, f"killed by signal {-rc}" if rc < 0 else f"exited {rc}")
 
-    def _check_hangs(self, now: float, seen: dict[str, float]) -> None:
+    def _check_hangs(self, now: float, seen: dict[str, float],
+                     kseen: dict[str, int] | None = None) -> None:
         """A node hangs when its output topic is silent for HANG_PERIODS of its periods
         while its input still flows (HANG_RULES), counted from the first input it has not
-        answered (not from its last output: its input may itself have paused)."""
+        answered (not from its last output: its input may itself have paused). An input is
+        answered by an output of its step (``kseen``: the highest k seen on each topic) — not
+        by arrival order: two nodes' messages reach the launcher over two links, and a
+        step's answer may land before the step's input."""
+        kseen = kseen or {}
         for name, (out_t, in_t) in HANG_RULES.items():
             r = self.reports[name]
             last = seen.get(out_t)
@@ -475,7 +544,9 @@ class Supervisor:
             if in_t is not None:
                 t_in = seen.get(in_t)
                 fed = t_in is not None and now - t_in < self._limit(in_t)
-                if t_in is None or t_in <= last:
+                k_in, k_out = kseen.get(in_t), kseen.get(out_t)
+                if t_in is None or t_in <= last or (
+                        k_in is not None and k_out is not None and k_out >= k_in):
                     self.unanswered.pop(name, None)  # every input so far answered
                 else:  # silent since the first input it has not answered (its input too
                     # may have been silent before, waiting on a neighbour: a restart)
@@ -520,6 +591,13 @@ def _reap(procs: list[subprocess.Popen], grace: float) -> None:
         try:
             p.wait(timeout=max(0.1, end - time.monotonic()))
         except subprocess.TimeoutExpired:
+            # not stopped in time: every thread's stack into its log first (the node's
+            # faulthandler, hil.rig.node), then SIGKILL
+            try:
+                p.send_signal(signal.SIGUSR1)
+                p.wait(timeout=DUMP_WAIT)
+            except (ProcessLookupError, subprocess.TimeoutExpired):
+                pass
             p.kill()
             p.wait(timeout=5.0)
 

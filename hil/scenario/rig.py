@@ -16,13 +16,15 @@ class RigConfigError(ValueError):
 @dataclass(frozen=True)
 class RestartPolicy:
     """``[rig.restart] NODE = "on-failure"`` (or a table ``{policy = "on-failure", limit = 3,
-    backoff = 0.5}``): the launcher starts the node again when it dies or hangs, at most
+    backoff = 0.1}``): the launcher starts the node again when it dies or hangs, at most
     ``limit`` times, ``backoff`` s after each failure (doubled for each failure in a row
-    within 30 s of its start: hil.rig.supervisor.BACKOFF_RESET_S)."""
+    within 30 s of its start: hil.rig.supervisor.BACKOFF_RESET_S). The default is short: while
+    a controller or driver is down the vehicle is in neutral, and every 0.1 s of it is speed
+    lost (a node failing at once again and again still meets ``limit`` within a second)."""
 
     policy: str = "no"  # no | on-failure
     limit: int = 3
-    backoff: float = 0.5
+    backoff: float = 0.1
 
 
 def restart_policy(node: str, value: Any) -> RestartPolicy:
