@@ -491,6 +491,22 @@ def test_cli_decode_capture(tmp_path, capsys):
     assert "ESC_Command RPM_Setpoint" not in capsys.readouterr().out
 
 
+def test_cli_decode_names_a_counter_clash(tmp_path, capsys):
+    """Two senders on the ESC's status id whose counters run together: the second frame with
+    the same counter is a repeat with other bytes, shown and tallied as a clash."""
+    path = tmp_path / "run.log"
+    dev, forger = FrameEncoder(), FrameEncoder()
+    with CaptureWriter(path) as w:
+        w.write(Frame(0.00, *forger.encode_esc_status(387.3, 1.0, 24.0, 25.0)))
+        w.write(Frame(0.01, *dev.encode_esc_status(1360.0, 1.0, 24.0, 25.0)))
+        w.write(Frame(0.02, *dev.encode_esc_status(1360.0, 1.0, 24.0, 25.0)))
+    assert hil_main(["can", "decode", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "ESC_Status REJECT bad_counter (counter clash: other bytes, a second sender)" in out
+    assert "bad_counter 1, counter_gap 0, counter_clash 1, accepted 2" in out
+    assert re.search(r"200\s+ESC_Status\s+3\s+2\s+bad_counter 1 \(of them clashes 1\)", out)
+
+
 @pytest.mark.slow  # a `hil can dump` process
 def test_cli_send_and_dump_between_processes(request, capsys, procs):
     cfg = _udp_cfg(request)
