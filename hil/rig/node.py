@@ -62,6 +62,7 @@ class RigNode(abc.ABC):
         — the plant at the start, a node the launcher restarted)."""
         self.scn = scn
         self.wait_recorder = wait_recorder
+        self.start_timeout = START_TIMEOUT  # s for the recorder (a node may set its own)
         self.rig = scn.rig
         self.run_dir = Path(run_dir) if run_dir else None
         self.duration = duration  # s of wall time, None: until the scenario's end or a signal
@@ -181,7 +182,7 @@ class RigNode(abc.ABC):
                 stop.set()
 
     def _await_recorder(self) -> bool:
-        end = time.monotonic() + START_TIMEOUT
+        end = time.monotonic() + self.start_timeout
         while not self.node.stop.is_set() and time.monotonic() < end:
             if RECORDER in self.node.alive_nodes(1.0):
                 return True
