@@ -23,7 +23,7 @@ from typing import IO, Any, Callable, Mapping, TypeVar
 from hil.transport.can.config import unique_udp_channel
 
 __all__ = ["reserve_ports", "free_tcp_base", "free_udp_port", "isolated_rig", "as_sets",
-           "wait_for", "can_flood"]
+           "wait_for", "process_gone", "can_flood"]
 
 T = TypeVar("T")
 
@@ -105,6 +105,17 @@ def wait_for(check: Callable[[], T], timeout: float, what: str, poll: float = 0.
         if time.monotonic() >= end:
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
         time.sleep(poll)
+
+
+def process_gone(pid: int) -> bool:
+    """True once ``pid`` has exited (a zombie counts as gone) or been reaped.
+
+    A process reaped between opening ``/proc/PID/stat`` and reading it makes the read fail
+    with ESRCH (ProcessLookupError), not FileNotFoundError: both mean gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return True
 
 
 def can_flood(can: Mapping[str, Any], load: float, seconds: float, seed: int = 0,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import threading
 
 import numpy as np
@@ -132,3 +133,26 @@ def test_a_block_locked_by_another_process_is_not_handed_out(tmp_path, monkeypat
     finally:
         holder.stdin.close()
         holder.wait(timeout=10)
+
+
+def test_a_process_is_gone_when_it_is_a_zombie_or_reaped_not_before(monkeypatch):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from hil import testing
+    child = subprocess.Popen([sys.executable, "-c", "import sys; sys.stdin.read()"],
+                             stdin=subprocess.PIPE)
+    try:
+        assert not testing.process_gone(child.pid)
+        child.stdin.close()  # it exits; not yet reaped: a zombie
+        testing.wait_for(lambda: testing.process_gone(child.pid), 20.0, "the child to exit")
+        assert Path(f"/proc/{child.pid}").exists()  # still a zombie, and counted as gone
+    finally:
+        child.wait()
+    assert testing.process_gone(child.pid)
+
+    def reaped_while_reading(self, *a, **k):  # what /proc does when the process goes mid-read
+        raise ProcessLookupError(3, "No such process")
+    monkeypatch.setattr(Path, "read_text", reaped_while_reading)
+    assert testing.process_gone(os.getpid())

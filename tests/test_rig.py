@@ -13,7 +13,7 @@ from hil.rig.recorder import read_mcap
 from hil.rig.supervisor import launch
 from hil.scenario.loader import load_scenario
 from hil.sim.runner import run
-from hil.testing import as_sets, isolated_rig, wait_for
+from hil.testing import as_sets, isolated_rig, process_gone, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -249,14 +249,6 @@ def test_a_clean_run_ends_with_neutral_on_the_bus(tmp_path, clock):
     assert _last(tmp_path / "run", "ESC_Status")["Fault_Watchdog"] == 0
 
 
-def _gone(pid):
-    try:
-        with open(f"/proc/{pid}/status") as f:
-            return any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
-    except FileNotFoundError:
-        return True
-
-
 def test_the_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path, procs):
     """SIGKILL of `hil launch` used to orphan the nodes (alive 74 s later). Now each node sees
     its supervisor gone within 0.1 s and stops the normal way: the driver ramps toward
@@ -273,11 +265,11 @@ def test_the_nodes_stop_by_themselves_when_the_launcher_is_killed(tmp_path, proc
     t_kill = time.monotonic()
     os.kill(launcher.pid, signal.SIGKILL)
     try:
-        wait_for(lambda: all(_gone(p) for p in pids.values()), 20.0, "every node to exit")
+        wait_for(lambda: all(process_gone(p) for p in pids.values()), 20.0, "every node to exit")
         took = time.monotonic() - t_kill
     finally:
         for p in pids.values():  # they are ours: if one lingers, end it by its PID
-            if not _gone(p):
+            if not process_gone(p):
                 os.kill(p, signal.SIGKILL)
     assert took <= 4.0, f"the nodes took {took:.2f} s (target 2 s; 2x for a loaded host)"
     for name in pids:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import pytest
 
+from hil.testing import process_gone
 from hil.vm import guest as vm
 from hil.vm import pytest_plugin as vm_pytest
 
@@ -282,13 +283,6 @@ def test_cli_status_of_an_empty_cache(tmp_path, capsys):
 # ----------------------------------------------------------------------------- runner, fake QEMU
 
 
-def _alive(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.slow  # a fake QEMU process
 def test_hung_guest_is_killed_by_pid(tmp_path, monkeypatch):
     pidfile = tmp_path / "pid"
@@ -299,7 +293,7 @@ def test_hung_guest_is_killed_by_pid(tmp_path, monkeypatch):
                results_dir=tmp_path / "res", timeout=1.0)
     assert r.timed_out and r.exit_code is None
     assert 1.0 <= time.monotonic() - t0 < 10.0
-    assert not _alive(int(pidfile.read_text()))
+    assert process_gone(int(pidfile.read_text()))
 
 
 @pytest.mark.slow  # fake QEMU processes
