@@ -550,6 +550,9 @@ class ActuatorDriver:
         self._next_hb: float | None = None
         self._last_seq: int | None = None
         self._rx_t: list[float | None] = [None] * 5
+        # when each device's last used status arrived (the bus's timestamp, in this driver's
+        # time; the read time where the bus has none): a stalled driver reads old frames now
+        self._rx_arrived: list[float | None] = [None] * 5
         self._resync_t = -math.inf  # the limiter's last resync (:meth:`_resync`)
         self._rx_sig: list[Any] = [None] * 5  # drivers.protocol.Status per device
         self._rx_fault = [False] * 5
@@ -767,10 +770,11 @@ class ActuatorDriver:
         (a bumpless return: the rate limit holds against the shaft's real speed; from the
         setpoint, a controller restarted mid-run had the thruster held hundreds of rev/min
         below the speed it was still turning at, the vehicle slowing for seconds more)."""
-        st, rt = self._rx_sig[0], self._rx_t[0]
-        # (not a status read up to a resync: what a stalled driver finds queued is old)
-        if st is None or rt is None or t - rt > self._cfg.status_timeout or st.fault \
-                or rt <= self._resync_t:
+        st, rt, ra = self._rx_sig[0], self._rx_t[0], self._rx_arrived[0]
+        # (not a status that arrived before a resync — read up to it, or after it: what a
+        # stalled driver finds queued is as old as the stall, however late it reads it)
+        if st is None or rt is None or ra is None or t - ra > self._cfg.status_timeout \
+                or st.fault or rt <= self._resync_t or ra <= self._resync_t:
             return
         n = st.values[0]
         if n is None or not _isfinite(n):
@@ -994,9 +998,11 @@ class ActuatorDriver:
         return None if ev.status is None else self.feedback(t)
 
     def receive(self, t: float, arbitration_id: int, data: bytes,
-                is_extended_id: bool = False) -> RxEvent:
+                is_extended_id: bool = False, arrived: float | None = None) -> RxEvent:
         """Like :meth:`on_frame`, returning what the frame was (:class:`RxEvent`: outcome,
-        the status, and which device's status message it completed, if any)."""
+        the status, and which device's status message it completed, if any). ``arrived``:
+        when the frame reached this host (the bus's receive timestamp on this driver's
+        clock), if earlier than ``t``, the time it was read."""
         if not _isfinite(t):
             raise ValueError(f"receive time must be finite, got {t!r}")
         ext = bool(is_extended_id)
@@ -1045,6 +1051,8 @@ class ActuatorDriver:
         if st is not None:
             idx = st.device
             self._rx_t[idx] = t
+            self._rx_arrived[idx] = t if arrived is None or not _isfinite(arrived) \
+                else min(t, arrived)
             self._rx_sig[idx] = st
             self._rx_fault[idx] = st.fault
         return ev

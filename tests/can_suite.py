@@ -110,6 +110,22 @@ class BackendSuite:
         assert rx.recv(2.0) is not None
         assert tx.recv(0.05) is None
 
+    def test_a_frame_read_late_knows_its_age(self, make_bus):
+        """A reader that was away (a stalled process) finds frames that arrived while it
+        was: their ``age`` (the bus's receive timestamp against the read) says how long they
+        waited, so a driver does not take them for the device's present state."""
+        tx, rx = make_bus(), make_bus()
+        tx.send(0x101, b"\x01")
+        first = rx.recv(5.0)
+        tx.send(0x102, b"\x02")
+        t_sent = time.monotonic()
+        time.sleep(0.5)  # the subject: half a second in which nobody reads
+        late = rx.recv(5.0)
+        waited = time.monotonic() - t_sent
+        assert first is not None and late is not None and late.arbitration_id == 0x102
+        assert 0.45 <= late.age <= waited + 0.05, (late.age, waited)
+        assert 0.0 <= first.age < late.age
+
     def test_order_preserved(self, make_bus):
         tx, rx = make_bus(), make_bus()
         sent = traffic(300)

@@ -811,3 +811,25 @@ def test_after_a_stall_the_limiter_ramps_from_the_devices_safe_output():
     assert _esc_setpoints(frames) == [0.0]
     r = drv.command(3.1, 1300.0, 0.0, 0.0, seq=1)  # a restarted controller
     assert r.accepted and r.n == pytest.approx(50.0, abs=0.1)  # 500 rpm/s x 0.1 s from 0
+
+
+def test_statuses_a_stalled_driver_reads_after_its_resync_are_known_old_by_their_arrival():
+    """The same stall, with the queued status frames read just *after* the resync (the
+    receiving thread drains its socket while the first neutral goes out): by their read time
+    they are fresh, and the command that left neutral ramped from their 1,300 rpm while the
+    ESC's own watchdog had it at 0 (tests/test_rig.py: 0 -> 1,398 rpm in one frame). By their
+    arrival (the bus's receive timestamp) they are as old as the stall: the ramp starts
+    from 0."""
+    for arrived, expect in ((0.5, 50.0), (None, 1300.0)):
+        enc = FrameEncoder()
+        drv = ActuatorDriver(DriverConfig(thruster=ThrusterLimits(ndot_max=500.0)),
+                             initial=(1300.0, 0.0, 0.0))
+        drv.command(0.0, 1300.0, 0.0, 0.0, seq=0)
+        drv.poll(0.0)
+        assert _esc_setpoints(drv.poll(3.0)) == [0.0]  # stalled 3 s: resync, neutral from 0
+        for fid, data in status_frames(enc, rpm=1300.0):  # queued at 0.5 s, read at 3.01
+            drv.receive(3.01, fid, data, arrived=arrived)
+        r = drv.command(3.1, 1300.0, 0.0, 0.0, seq=1)
+        # with no arrival time the read time is all there is: the frames look fresh
+        assert r.accepted and r.n == pytest.approx(expect, abs=0.1), arrived
+        assert drv.counters["watchdog.resumed_from_status"] == (arrived is None)

@@ -249,3 +249,26 @@ def test_a_standby_node_runs_only_when_told_and_a_restart_takes_it(tmp_path, pro
     sup2 = Supervisor(load_scenario("figure8", {"run": {"mode": "launch"}, "fault": [
         {"t": 1.0, "kind": "restart", "node": "driver"}]}), tmp_path / "r2", progress=False)
     assert sup2._may_restart() == ["driver"]
+
+
+def test_a_stop_signal_in_the_stop_events_own_locked_window_still_stops(tmp_path):
+    """SIGTERM arriving while the main thread holds the stop event's lock (the few bytecodes
+    of each ``stop.wait()`` that hold it: the loops call it hundreds of times a second): the
+    handler returns at once and ``stop`` is set — before, the handler's ``stop.set()`` waited
+    for the lock its own thread held, and the node never stopped (seen once as a driver
+    SIGKILLed at the end of a run)."""
+    import subprocess
+    import sys
+
+    code = ("import os, signal, threading, time\n"
+            "from hil.runtime import install_stop_handlers\n"
+            "stop = threading.Event()\n"
+            "install_stop_handlers(stop)\n"
+            "with stop._cond:  # the window inside Event.wait() that holds the lock\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    for _ in range(1000):  # bytecodes: the Python handler runs among them\n"
+            "        pass\n"
+            "    print('handler returned', flush=True)\n"
+            "print('stopped', stop.wait(30), flush=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.stdout.splitlines() == ["handler returned", "stopped True"], (r.stdout, r.stderr)

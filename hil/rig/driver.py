@@ -171,7 +171,8 @@ class DriverNode(RigNode):
                 self.capture.write(f, rx=True)
             with self.lock:
                 now = self.clock.now()
-                ev = self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id)
+                ev = self.drv.receive(now, f.arbitration_id, f.data, f.is_extended_id,
+                                      arrived=now - f.age)
                 self._report_conflict(ev, f)
                 fb = None
                 if now - self.last_fb >= FEEDBACK_PERIOD:

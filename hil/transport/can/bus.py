@@ -39,6 +39,7 @@ import math
 import os
 import select
 import socket
+import struct
 import sys
 import threading
 import time
@@ -84,8 +85,10 @@ class Backend(abc.ABC):
         """Put one frame on the bus (raises OSError/can.CanError on a transport failure)."""
 
     @abc.abstractmethod
-    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
-        """The next classic data frame, or None after ``timeout`` s."""
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool, float] | None:
+        """The next classic data frame, or None after ``timeout`` s: id, data, extended, and
+        its age (s since the kernel or the bus took it in, by its timestamp; 0.0 where the
+        interface's timestamps are not on the wall clock)."""
 
     def fileno(self) -> int:
         return -1
@@ -133,6 +136,17 @@ def _drop_own_port(sock: socket.socket, port: int) -> Any:
     return code
 
 
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux: 35
+_STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec
+AGE_MAX = 60.0  # s: an age past this is a clock step, not a frame that old (taken as 0)
+
+
+def _age(stamp: float) -> float:
+    """Seconds since ``stamp`` (time.time() base), 0.0 if it is in the future or absurd."""
+    age = time.time() - stamp
+    return age if 0.0 <= age <= AGE_MAX else 0.0
+
+
 # errno of a socket whose interface is down (or was, and told the socket once): a CAN link
 # that may come back, not a broken bus
 LINK_ERRNOS = frozenset({errno.ENETDOWN})
@@ -151,24 +165,26 @@ def _errno(e: BaseException) -> int | None:
 class _PythonCanBackend(Backend):
     """virtual and socketcan: python-can's own bus does everything."""
 
-    def __init__(self, bus: Any) -> None:
+    def __init__(self, bus: Any, wall_stamps: bool = False) -> None:
         import can
 
         self._can = can
         self._bus = bus
+        self._wall = wall_stamps  # msg.timestamp is time.time() at arrival (socketcan, virtual)
 
     def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
         self._bus.send(self._can.Message(arbitration_id=arbitration_id, data=data,
                                          is_extended_id=is_extended_id, is_fd=False))
 
-    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool, float] | None:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             msg = self._bus.recv(timeout)
             if msg is None:
                 return None
             if not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd):
-                return msg.arbitration_id, bytes(msg.data), msg.is_extended_id
+                age = _age(msg.timestamp) if self._wall else 0.0
+                return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, age
             self.skipped += 1
             if deadline is not None:
                 timeout = max(0.0, deadline - time.monotonic())
@@ -204,6 +220,11 @@ class _UdpBackend(Backend):
         try:
             self._rx = socket.socket(fileno=os.dup(self._bus.fileno()))
             _raise_rcvbuf(self._rx)
+            try:  # the kernel's arrival time of each datagram: a frame's real age
+                self._rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self._stamped = True
+            except OSError:
+                self._stamped = False
             if sys.platform.startswith("linux"):
                 # Linux delivers to a socket every group joined by anyone on its port unless
                 # IPV6_MULTICAST_ALL is off: without this, two groups on one port hear each other.
@@ -229,7 +250,7 @@ class _UdpBackend(Backend):
         assert self._tx is not None
         self._tx.sendto(self._pack(msg), self._dest)
 
-    def recv(self, timeout: float | None) -> tuple[int, bytes, bool] | None:
+    def recv(self, timeout: float | None) -> tuple[int, bytes, bool, float] | None:
         rx = self._rx
         assert rx is not None
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -237,7 +258,16 @@ class _UdpBackend(Backend):
             ready, _, _ = select.select([rx], [], [], timeout)
             if not ready:
                 return None
-            payload, sender = rx.recvfrom(4096)
+            age = 0.0
+            if self._stamped:
+                payload, anc, _, sender = rx.recvmsg(4096, _STAMP_SPACE)
+                for level, kind, data in anc:
+                    if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS \
+                            and len(data) >= 16:
+                        sec, ns = struct.unpack_from("qq", data)
+                        age = _age(sec + ns * 1e-9)
+            else:
+                payload, sender = rx.recvfrom(4096)
             if not (self._own and sender[1] == self._own_port):
                 try:
                     msg = self._unpack(payload, check=True)
@@ -245,7 +275,7 @@ class _UdpBackend(Backend):
                     msg = None
                 if msg is not None and not (msg.is_error_frame or msg.is_remote_frame
                                             or msg.is_fd):
-                    return msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id)
+                    return msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id), age
                 self.skipped += 1
             if deadline is not None:
                 timeout = max(0.0, deadline - time.monotonic())
@@ -351,7 +381,7 @@ class CanBus:
         if got is None:
             return None
         t = self._clock()
-        arbitration_id, data, ext = got
+        arbitration_id, data, ext, age = got
         try:
             bits = frame_bits(arbitration_id, data, ext)
         except (ValueError, TypeError):
@@ -360,7 +390,7 @@ class CanBus:
             self._n["frames_received"] += 1
             self._n["bits_received"] += bits
             self._meter.add(t, bits)
-        frame = Frame(t, arbitration_id, data, ext, True)
+        frame = Frame(t, arbitration_id, data, ext, True, age)
         if self._capture is not None:
             self._write_capture(frame)
         return frame
@@ -421,7 +451,8 @@ def _open_udp_multicast(cfg: BusConfig, can: Any) -> Backend:
 
 def _open_virtual(cfg: BusConfig, can: Any) -> Backend:
     return _PythonCanBackend(can.Bus(interface="virtual", channel=cfg.channel,
-                                     receive_own_messages=cfg.receive_own_messages))
+                                     receive_own_messages=cfg.receive_own_messages),
+                             wall_stamps=True)
 
 
 def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
@@ -436,7 +467,7 @@ def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
     # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
     # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
     _raise_rcvbuf(bus.socket)
-    return _PythonCanBackend(bus)
+    return _PythonCanBackend(bus, wall_stamps=True)  # the kernel's receive timestamps
 
 
 # interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory

@@ -219,10 +219,13 @@ def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
 class Frame(NamedTuple):
     """One classic CAN frame: ``t`` (s, the bus clock: reception or send time),
     ``arbitration_id``, ``data`` (0..8 bytes), ``is_extended_id``; ``is_rx`` False for
-    frames this node sent (captures)."""
+    frames this node sent (captures); ``age``: how long a received frame had waited before it
+    was read (s, by the kernel's or the bus's arrival timestamp; 0.0 where unknown) — a
+    stalled reader finds its queue that old."""
 
     t: float
     arbitration_id: int
     data: bytes
     is_extended_id: bool = False
     is_rx: bool = True
+    age: float = 0.0
