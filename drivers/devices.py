@@ -10,8 +10,8 @@ is called: ESC first-order lag toward its setpoint with its own ramp limit; serv
 lag with rate limit toward a setpoint clipped at the mechanical stop. Events that change a
 setpoint inside an interval (device watchdog expiry, the overtemp ramp crossing a threshold)
 split the interval at their exact time. The ESC temperature (a first-order thermal model driven
-by I²) is integrated with the mean of I² over each interval: nearly, not exactly,
-step-size independent (its time constant is a minute).
+by I²) is integrated with the trapezoidal mean of I² over pieces of at most 50 ms of each
+interval: nearly, not exactly, step-size independent (its time constant is a minute).
 
 Hardware ceilings, as an ESC configured for the vehicle has them: ``esc_n_max`` (the speed it
 goes to at most), ``esc_reverse`` (False: forward only, a negative setpoint means 0) and its
@@ -78,6 +78,9 @@ __all__ = [
 ]
 
 DEVICES = ("esc", "fin1", "fin2", "fin3", "fin4")
+THERMAL_STEP = 0.05  # s: the longest piece the ESC temperature's I² is averaged over
+
+
 FAULT_MODES = ("none", "stuck", "no_reply", "late_reply", "corrupt", "overtemp", "bus_silence")
 CORRUPT_KINDS = ("checksum", "counter", "random")
 
@@ -497,10 +500,20 @@ class DeviceBank:
                              p.thruster_rate, dt)
             if overtemp:
                 temp = esc.ot_temp0 + esc.fault.ramp * (te - esc.ot_t0)
-            else:
-                i0, i1 = self._esc_current(n0), self._esc_current(n)
-                t_ss = cfg.ambient_temp + cfg.temp_rise_per_amp2 * 0.5 * (i0 * i0 + i1 * i1)
-                temp = t_ss + (temp - t_ss) * math.exp(-dt / cfg.thermal_tau)
+            else:  # I² by the trapezoid over pieces of at most THERMAL_STEP: a long
+                # interval (the shaft spinning down after a watchdog) is not one straight line
+                pieces = max(1, math.ceil(dt / THERMAL_STEP - 1e-9))
+                h = dt / pieces
+                target = None if stuck else self._esc_target(esc, expired, level_temp)
+                na, ia = n0, self._esc_current(n0)
+                decay = math.exp(-h / cfg.thermal_tau)
+                for j in range(pieces):
+                    nb = n if j == pieces - 1 or target is None else lag_rate(
+                        na, target, p.thruster_tau, p.thruster_rate, h)
+                    ib = self._esc_current(nb)
+                    t_ss = cfg.ambient_temp + cfg.temp_rise_per_amp2 * 0.5 * (ia * ia + ib * ib)
+                    temp = t_ss + (temp - t_ss) * decay
+                    na, ia = nb, ib
             t = te
             if not expired and t >= esc.wd_at:
                 expired = True

@@ -110,6 +110,36 @@ def test_a_sensor_fault_in_hil_sim_is_applied_at_its_time_recorded_and_reproduci
     assert lost and min(lost) == pytest.approx(8.0) and max(lost) == pytest.approx(10.9)
 
 
+def test_settle_holds_the_error_after_each_fault_ends_and_fails_with_its_evidence(tmp_path):
+    """[expect] settle: the tracking error (the run's time series) under error_m from
+    within_s after each fault's end, to the next fault or the end of the run."""
+    from hil.campaign.expect import evaluate
+    from hil.results.rundir import write_run
+    from hil.sim.runner import run
+
+    with pytest.raises(ScenarioError, match="settle must be a table"):
+        load_scenario("figure8", {"expect": {"settle": {"error_m": 0.5}}})
+    with pytest.raises(ScenarioError, match="settle"):
+        load_scenario("figure8", {"expect": {"settle": {"error_m": -1.0, "within_s": 5.0}}})
+    over = {"run": {"duration": 40.0}, "fault": [
+        {"t": 10.0, "kind": "sensor", "sensor": "dvl", "duration": 10.0}]}
+
+    def judged(settle, **more):
+        scn = load_scenario("figure8", {**over, **more, "expect": {"settle": settle}})
+        r = run(scn)
+        d = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
+        d.mkdir()
+        write_run(d, scn.raw, r.summary, r.columns)
+        return next(c for c in evaluate(scn, d, r.summary) if c.name == "settle")
+
+    ok = judged({"error_m": 0.5, "within_s": 10.0})
+    assert ok.ok and ok.evidence.startswith("after 20 s: peak "), ok.evidence
+    tight = judged({"error_m": 0.001, "within_s": 10.0})
+    assert not tight.ok and "under 0.001 m from inf s" in tight.evidence, tight.evidence
+    short = judged({"error_m": 0.5, "within_s": 30.0})  # 20 s left after the fault
+    assert not short.ok and "less than 30 s to settle in" in short.evidence
+
+
 def test_a_wrong_expectation_fails_with_its_evidence(tmp_path):
     f = tmp_path / "too-strict.toml"
     f.write_text('[run]\nname = "too-strict"\nmode = "sim"\n[expect]\ntotal_rms_max = 0.001\n')
@@ -205,6 +235,17 @@ def test_the_new_invariants_fail_on_the_evidence_that_breaks_them(tmp_path):
              "t_unix": 5.0, "seconds": 1.0, "sent": 50, "planned": 50}]
     c2 = _nothing_foreign_obeyed(Evidence(tmp_path / "c"), flood + lie, 300, sent)
     assert "lying" not in c2.evidence
+    # in lockstep a wall second is many steps: the window is in the rig's time when the
+    # summary gives it — the lie's value 16 simulated seconds after the last lie (inside the
+    # wall-clock window) is the ESC's own speed; 0.3 s into the lies it is a lie used
+    in_rig = [{**sent[0], "t_unix": 0.2, "seconds": 0.4, "t_rig": 10.54, "t_rig_end": 12.0}]
+    for d, t_rig, used in (("late", 28.4, False), ("during", 10.84, True)):
+        (tmp_path / d).mkdir()
+        ev = _evidence(tmp_path / d, fly, messages=[
+            ("driver/feedback", 0.25, {"n": LIE_RPM, "t": t_rig})])
+        c3 = _nothing_foreign_obeyed(ev, flood + lie, 300, in_rig)
+        assert ("1 feedback messages report a lying ESC status" in c3.evidence) is used, \
+            (t_rig, c3.evidence)
     assert "actuator states the plant used are no genuine feedback (first 999 rpm)" \
         in c.evidence
     # a forged step number passed on in a node's own messages

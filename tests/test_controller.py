@@ -9,6 +9,7 @@ from controller.tde import (
     ControllerConfigError,
     ControllerParams,
     Status,
+    SurgeModel,
     initial_memory,
     step,
 )
@@ -48,7 +49,10 @@ def test_errors_in_path_frame_signs():
     m = meas_on_ref(z=REF.z - 1.0)
     _, diag, _ = step(m, REF, P, initial_memory(P))
     assert diag.ez == pytest.approx(math.cos(REF.theta), rel=1e-9)
-    assert diag.mu_q == pytest.approx(REF.qdot - P.gains.K_z * diag.ez, abs=1e-9)
+    # (through the line-of-sight bound: c tanh(ez / c), c = K_theta * 20 deg / K_z = 2.09 m)
+    c = P.gains.K_theta * math.radians(P.max_intercept_pitch_deg) / P.gains.K_z
+    assert diag.mu_q == pytest.approx(REF.qdot - P.gains.K_z * c * math.tanh(diag.ez / c),
+                                      abs=1e-9)
 
 
 def test_tde_uses_applied_command_and_window():
@@ -94,7 +98,7 @@ def test_fin_mapping_signed_k_delta():
     assert diag.tau_r > 0 and cmd.delta_r < 0
 
 
-@pytest.mark.parametrize("field", ["x", "u", "q", "psi", "vn"])
+@pytest.mark.parametrize("field", ["x", "z", "q", "r", "theta", "psi"])
 @pytest.mark.parametrize("bad", [math.nan, math.inf])
 def test_nan_measurement_holds_then_failsafe_never_nan(field, bad):
     mem = initial_memory(P, n0=1300.0)
@@ -141,3 +145,125 @@ def test_invalid_params_rejected(change):
 def test_unstable_gains_rejected():
     with pytest.raises(UnstableGains, match="p_cy"):
         P.with_(K_y=10.0)
+
+
+PATH = FigureEight()
+REMUS_SURGE = SurgeModel(m11=31.41, T_nn=1.7156e-06, T_nu=0.0, X_uu=-1.62)
+
+
+def on_path(k, **changes):
+    """Sample k of a vehicle flying the path exactly (from t = 10 s, at 10 Hz): its
+    measurement and the reference there."""
+    ref = PATH.desired(10.0 + 0.1 * k)
+    return meas_on_ref(ref, **changes), ref
+
+
+def spiked(m, du):
+    """The DVL's surge ``du`` off, its ground velocity with it (as plant.sensors glitches)."""
+    ct = math.cos(m.theta)
+    return m._replace(u=m.u + du, vn=m.vn + du * ct * math.cos(m.psi),
+                      ve=m.ve + du * ct * math.sin(m.psi), vd=m.vd - du * math.sin(m.theta))
+
+
+@pytest.mark.parametrize("attitude", ["flight_path", "paper"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_dvl_loss_is_flown_on_dead_reckoning_then_neutral_after_the_outage_limit(attitude, bad):
+    """Only the DVL lost: no hold, no neutral — the controller flies on its estimate of the
+    surge and the ground velocity (Status.DVL_DEAD_RECKONING) until dvl_outage_s, then goes
+    neutral; the first DVL sample back flies on it again."""
+    p = P.with_(attitude=attitude, dvl_outage_s=2.0, surge=REMUS_SURGE)
+    mem = initial_memory(p, n0=1264.0)
+    for k in range(20):
+        cmd0, _, mem = step(*on_path(k), p, mem)
+    cmds, stats, u_es = [], [], []
+    for k in range(20, 45):  # 2.5 s: 20 samples within the limit, then neutral
+        m, ref = on_path(k, u=bad, vn=bad, ve=bad, vd=bad)
+        cmd, diag, mem = step(m, ref, p, mem)
+        assert all(math.isfinite(v) for v in cmd)
+        cmds.append(cmd)
+        stats.append(Status(diag.status))
+        u_es.append(diag.u_e)
+        if len(cmds) <= 20:  # flown: the TDE runs on the estimate
+            assert math.isfinite(diag.h_u) and math.isfinite(diag.tau_u)
+    assert all(s & Status.DVL_DEAD_RECKONING for s in stats)
+    assert not any(s & Status.HELD for s in stats[:20])
+    # flying on: the estimated surge is the path's speed to a few cm/s, the thruster stays
+    assert max(abs(e) for e in u_es[:20]) < 0.03, u_es
+    assert all(abs(c.n - cmd0.n) < 30.0 for c in cmds[:20]), [c.n for c in cmds[:20]]
+    assert stats[-1] & Status.FAILSAFE and cmds[-1].n < cmds[19].n  # ramping to neutral
+    for k in range(45, 105):
+        cmd, diag, mem = step(*on_path(k, u=bad, vn=bad, ve=bad, vd=bad), p, mem)
+    assert cmd == Command(0.0, 0.0, 0.0)
+    cmd, diag, mem = step(*on_path(105), p, mem)
+    assert diag.status == Status.OK and mem.dr.dvl_out == 0
+
+
+def test_a_dvl_spike_is_refused_by_the_innovation_check_and_counted():
+    """A DVL surge 0.3 m/s off for 3 samples (the paper's Fig. 15 spikes): each is refused
+    (DVL_REJECTED, flown on the estimate), the commands barely move; a DVL that keeps saying
+    so for more than dvl_reject_max samples is believed (it is the estimate that is wrong)."""
+    p = P.with_(surge=REMUS_SURGE)
+    raw_p = p.with_(dvl_gate=10.0)  # no innovation check, for scale
+    mem = initial_memory(p, n0=1264.0)
+    raw = initial_memory(raw_p, n0=1264.0)
+    for k in range(30):
+        cmd0, _, mem = step(*on_path(k), p, mem)
+        _, _, raw = step(*on_path(k), raw_p, raw)
+    m, ref = on_path(30)
+    _, d_raw, _ = step(spiked(m, 0.3), ref, raw_p, raw)
+    assert d_raw.u_e == pytest.approx(-0.3, abs=1e-6)  # the spike fed through
+    for k in range(30, 33):
+        m, ref = on_path(k)
+        cmd, diag, mem = step(spiked(m, 0.3), ref, p, mem)
+        assert Status(diag.status) & Status.DVL_REJECTED
+        assert abs(diag.u_e) < 0.01  # the estimate, not the spike
+        assert abs(cmd.n - cmd0.n) < 10.0
+    _, diag, mem = step(*on_path(33), p, mem)
+    assert diag.status == Status.OK and mem.dr.rejected == 0
+    # a lasting change: refused dvl_reject_max times, then believed
+    stats = []
+    for k in range(34, 34 + p.dvl_reject_max + 2):
+        m, ref = on_path(k)
+        _, diag, mem = step(spiked(m, 0.3), ref, p, mem)
+        stats.append(Status(diag.status))
+    assert all(s & Status.DVL_REJECTED for s in stats[:p.dvl_reject_max])
+    assert stats[p.dvl_reject_max] == Status.OK and stats[-1] == Status.OK
+
+
+def test_far_from_the_path_the_guidance_heads_for_it_at_the_intercept_angle():
+    """20 m to the side: unbounded, K_y ey asks for a heading K_y ey / K_psi = 4 rad off the
+    path (the vehicle turns away and circles); the line-of-sight bound asks for at most
+    max_intercept_deg, and near the path the term is the paper's to within 0.4 %."""
+    g = P.gains
+    side = (-math.sin(REF.psi), math.cos(REF.psi))
+    for off, bound_deg in ((20.0, 45.0), (-20.0, 45.0), (20.0, 30.0)):
+        p = P.with_(max_intercept_deg=bound_deg)
+        m = meas_on_ref(x=REF.x - off * side[0], y=REF.y - off * side[1])
+        _, diag, _ = step(m, REF, p, initial_memory(p))
+        assert diag.ey == pytest.approx(off, rel=1e-6)
+        asked = (diag.mu_r - REF.rdot - g.K_r * diag.r_e - g.K_psi * diag.psi_e) / g.K_psi
+        assert abs(asked) <= math.radians(bound_deg) * (1 + 1e-9)
+        assert abs(asked) > 0.99 * math.radians(bound_deg)
+        assert math.copysign(1.0, asked) == math.copysign(1.0, off)
+    m = meas_on_ref(x=REF.x - 0.3 * side[0], y=REF.y - 0.3 * side[1], z=REF.z - 0.2)
+    _, diag, _ = step(m, REF, P, initial_memory(P))
+    asked_y = (diag.mu_r - REF.rdot - g.K_r * diag.r_e - g.K_psi * diag.psi_e) / g.K_y
+    assert asked_y == pytest.approx(diag.ey, rel=4e-3)
+    asked_z = -(diag.mu_q - REF.qdot - g.K_q * diag.q_e - g.K_theta * diag.theta_e) / g.K_z
+    assert asked_z == pytest.approx(diag.ez, rel=4e-3)
+
+
+def test_a_floor_on_the_water_speed_raises_the_surge_demand_only_below_it():
+    """min_water_speed: the surge law asks for at least that speed through the water (the
+    dead reckoning's estimate) — here 1.4 m/s against the 1.3 the vehicle flies: u_e 0.1 m/s;
+    a floor below the flown speed changes nothing, and 0 is off."""
+    base = P.with_(surge=REMUS_SURGE)
+    mem = initial_memory(base, n0=1264.0)
+    for k in range(10):
+        _, _, mem = step(*on_path(k), base, mem)
+    out = {floor: step(*on_path(10), base.with_(min_water_speed=floor), mem)[1].u_e
+           for floor in (0.0, 1.0, 1.4)}
+    assert abs(out[0.0]) < 1e-3 and out[1.0] == out[0.0]
+    assert out[1.4] == pytest.approx(0.1, abs=2e-3)
+    with pytest.raises(ControllerConfigError):
+        base.with_(min_water_speed=-0.1)

@@ -15,24 +15,24 @@ from hil.scenario.loader import load_scenario
 from hil.testing import isolated_rig, wait_for
 from hil.transport.can.bus import open_bus
 from hil.transport.can.config import BusConfig
-from hil.transport.messages import encode
+from hil.transport.messages import MESSAGES, encode
 from hil.transport.participant import Participant
 
 pytestmark = pytest.mark.slow
 
-GOOD = dict(k=0, t=0.0, n=1200.0, delta_s=-0.1, delta_r=0.05, ex=0.0, ey=0.0, ez=0.0, h_u=0.0,
-            h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0, tau_q=0.0, tau_r=0.0,
-            status=0, t_nav_pub=0.0)
+GOOD = dict(k=0, t=0.0, t_ref=0.0, n=1200.0, delta_s=-0.1, delta_r=0.05, ex=0.0, ey=0.0,
+            ez=0.0, h_u=0.0, h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0,
+            tau_q=0.0, tau_r=0.0, status=0, t_nav_pub=0.0)
 
 
 def _garbage():
-    row = ["command", 1] + [GOOD[f] for f in GOOD]
+    row = ["command", MESSAGES["command"].version] + [GOOD[f] for f in GOOD]
     return [
         b"\xc1\xc1garbage",  # not msgpack
         msgpack.packb({"n": 1e9}),  # wrong schema
         msgpack.packb(["command", 99] + row[2:]),  # wrong version
         msgpack.packb(row[:5]),  # too few fields
-        msgpack.packb(["command", 1, "k"] + row[3:]),  # wrong type
+        msgpack.packb(["command", row[1], "k"] + row[3:]),  # wrong type
         b"\x00" * 70_000,  # oversize
         b"",
         encode("command", {**GOOD, "n": math.nan}),  # NaN: a valid message, rejected by the driver

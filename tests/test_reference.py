@@ -386,3 +386,29 @@ def test_random_lines(heading, pitch, length, speed):
     assert d.theta == pytest.approx(math.radians(pitch), abs=1e-12)
     assert math.remainder(d.psi - math.radians(heading), 2 * math.pi) == pytest.approx(0.0,
                                                                                        abs=1e-12)
+
+
+def test_the_reference_timing_laws():
+    import math as _m
+
+    from controller.timing import ReferenceClock, ReferenceTiming, TimingError, timing_from_config
+
+    fixed, wait = ReferenceTiming(), ReferenceTiming("wait", wait_error=0.5, wait_span=1.5)
+    for ex in (-3.0, 0.0, 0.4, 0.5, 1.0, 5.0, _m.nan):
+        assert fixed.rate(ex) == 1.0
+    assert [wait.rate(ex) for ex in (-3.0, 0.5, 0.8, 1.25, 2.0, 9.0)] == \
+        pytest.approx([1.0, 1.0, 0.8, 0.5, 0.0, 0.0])
+    assert wait.rate(_m.nan) == 1.0  # a held sample: no error known
+    c = ReferenceClock(wait)
+    assert c.at(3.0, _m.nan) == 3.0  # starts at the first step's time
+    assert c.at(3.1, 1.25) == pytest.approx(3.05)  # 0.1 s at half rate
+    assert c.at(3.4, 5.0) == pytest.approx(3.05)  # stopped: waits
+    assert c.at(3.5, 0.0) == pytest.approx(3.15)  # caught up: the clock's pace, never faster
+    f = ReferenceClock(fixed)
+    assert [f.at(t, 9.0) for t in (0.0, 0.1, 0.3)] == [0.0, 0.1, 0.3]
+    t, path = timing_from_config({"type": "line", "timing": "wait", "wait_error": 1.0})
+    assert t == ReferenceTiming("wait", 1.0) and path == {"type": "line"}
+    for bad in ({"timing": "slow"}, {"timing": "wait", "wait_span": 0.0},
+                {"wait_error": _m.nan}, {"wait_error": True}):
+        with pytest.raises(TimingError):
+            timing_from_config(bad)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import time
 
 import pytest
 
+from hil.results.rundir import read_timeseries
 from hil.rig.recorder import read_mcap
 from hil.rig.supervisor import launch
 from hil.scenario.loader import load_scenario
@@ -47,6 +49,29 @@ def test_lockstep_rig_matches_sim_and_reruns_identically(tmp_path):
                 "driver/applied", "driver/feedback"):
         assert topics.get(f"hil/{v}/{key}", 0) >= 300, key
     assert topics.get("/can", 0) > 300 * 6
+
+
+def test_a_waiting_reference_runs_the_same_in_the_rig_as_in_sim(tmp_path):
+    """reference.timing = "wait", started 10 m behind the path: the controller node tracks
+    the reference at its own clock t_ref (carried by each command), the summary judges the run
+    against the reference there, and rig and sim agree on how far that clock fell behind."""
+    behind = 10.0 / math.sqrt(2.0)  # the figure-eight starts heading 45 deg
+    scn = _scn(tmp_path, run={"duration": 30.0}, reference={"type": "figure8", "timing": "wait"},
+               initial={"offset": [-behind, -behind, 0.0]})
+    a = launch(scn, tmp_path / "a", progress=False)
+    assert a.ok, a.summary["nodes"]
+    sim = run(scn).summary
+    rt, st = a.summary["reference_timing"], sim["reference_timing"]
+    assert rt["law"] == st["law"] == "wait"
+    assert 4.0 < st["lag_end_s"] and rt["lag_end_s"] == pytest.approx(st["lag_end_s"], abs=0.5)
+    assert abs(a.summary["table1_rms_m"]["total"] - sim["table1_rms_m"]["total"]) <= 0.05
+    ts = read_timeseries(tmp_path / "a")
+    assert (ts["ref_t"] <= ts["t"] + 1e-9).all() and ts["ref_t"][-1] < ts["t"][-1] - 4.0
+    fixed = run(_scn(tmp_path, run={"duration": 30.0},
+                     initial={"offset": [-behind, -behind, 0.0]})).summary
+    assert fixed["reference_timing"]["lag_end_s"] == 0.0
+    # the waiting reference is caught: the run ends closer to its reference than fixed timing
+    assert sim["table1_rms_m"]["along_track"] < fixed["table1_rms_m"]["along_track"]
 
 
 # ---------------------------------------------------------------- wall clock and failsafe
@@ -342,7 +367,7 @@ def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
         "res", launch(scn, tmp_path / "run", progress=False)), daemon=True)
     th.start()
     _wait_sim_time(tmp_path / "run", 1.0)
-    forged = {"k": 10 ** 9, "t": 0.0, "n": 1500.0, "delta_s": 0.2, "delta_r": 0.2,
+    forged = {"k": 10 ** 9, "t": 0.0, "t_ref": 0.0, "n": 1500.0, "delta_s": 0.2, "delta_r": 0.2,
               "ex": 0.0, "ey": 0.0, "ez": 0.0, "h_u": 0.0, "h_q": 0.0, "h_r": 0.0, "hf_u": 0.0,
               "hf_q": 0.0, "hf_r": 0.0, "tau_u": 0.0, "tau_q": 0.0, "tau_r": 0.0, "status": 0}
     with Participant("forger", scn.rig, listen=False) as f:

@@ -108,12 +108,13 @@ def test_anti_windup_keeps_tde_bounded_and_recovers():
 
 
 @pytest.mark.slow  # 60 s flown
-def test_dvl_dropouts_hold_and_never_emit_nan():
+def test_dvl_dropouts_are_flown_on_dead_reckoning_spikes_refused_never_nan():
     r = run(load_scenario("figure8", {"run": {"duration": 60.0}, "sensors": {
         "dvl_dropout_rate": 0.05, "dvl_dropout_mean": 1.0, "dvl_glitch_rate": 0.05}}))
     s = r.summary
     assert s["sensor_events"]["dvl_dropouts"] > 0 and s["sensor_events"]["dvl_glitches"] > 0
-    assert s["held_samples"] > 0
+    assert s["dvl_dead_reckoning_samples"] > 0 and s["dvl_rejected_samples"] > 0
+    assert s["held_samples"] == 0 and s["failsafe_samples"] == 0  # never held, never neutral
     for k in ("cmd_n", "cmd_delta_s", "cmd_delta_r"):
         assert np.all(np.isfinite(r.columns[k]))
     assert not s["diverged"] and total(s) < 0.5
@@ -207,3 +208,26 @@ def test_cli_bad_input_is_one_error_line(capsys):
     assert main(["sim", "no-such-scenario"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: scenario not found") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("attitude", ["flight_path", "paper"])
+def test_far_off_the_path_the_vehicle_heads_for_it_and_a_waiting_reference_is_caught(attitude):
+    """Started 20 m to the side and 10 m behind the path's start (heading 45 deg): the
+    line-of-sight bound keeps the heading within 60 deg of the path's (before: two full
+    circles, never back); with reference.timing = "wait" the error is down to the form's own
+    level within 60 s, the reference having waited; with "fixed" it is still metres behind."""
+    off = {"offset": [-21.2132, 7.0711, 0.0]}
+    form = {"attitude": attitude}
+    res = {}
+    for timing in ("fixed", "wait"):
+        r = run(load_scenario("figure8", {"run": {"duration": 60.0}, "initial": off,
+                                          "controller": form,
+                                          "reference": {"type": "figure8", "timing": timing}}))
+        c = r.columns
+        rel = np.unwrap(c["psi"]) - np.unwrap(c["ref_psi"])
+        assert np.degrees(np.abs(rel)).max() < 60.0, timing
+        e = np.sqrt(c["ex"] ** 2 + c["ey"] ** 2 + c["ez"] ** 2)
+        res[timing] = (e[-50:].max(), r.summary["reference_timing"]["lag_end_s"])
+    level = 0.25 if attitude == "flight_path" else 0.8
+    assert res["wait"][0] < level < 2.0 < res["fixed"][0], res
+    assert res["wait"][1] > 5.0 and res["fixed"][1] == 0.0

@@ -574,7 +574,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
         p.start()
     th = threading.Thread(target=listen, daemon=True)
     th.start()
-    cmd = dict(k=0, t=0.0, n=1800.0, delta_s=0.4, delta_r=-0.4, ex=0.0, ey=0.0, ez=0.0,
+    cmd = dict(k=0, t=0.0, t_ref=0.0, n=1800.0, delta_s=0.4, delta_r=-0.4, ex=0.0, ey=0.0, ez=0.0,
                h_u=0.0, h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0, tau_q=0.0,
                tau_r=0.0, status=0, t_nav_pub=0.0)
     (down,) = parse_faults([{"t": 0.0, "kind": "bus_down", "duration": 1.0}])

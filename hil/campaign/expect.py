@@ -53,6 +53,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
+import numpy as np
+
 from hil.scenario.faults import INVARIANTS, LIES
 
 __all__ = ["Check", "evaluate"]
@@ -91,7 +93,8 @@ class Recording:
     ks: dict[str, set[int]]  # step numbers of the rig's (signed) messages, by node/topic
     applied: list[tuple[float, int, bool]]  # driver/applied: t, k, accepted
     feedback_n: set[float]  # every propeller speed the driver's feedback reported
-    feedback_lies: list[float]  # wall times of the feedback messages reporting a lie (LIES)
+    # (wall time, rig time) of the feedback messages reporting a lie's value (LIES)
+    feedback_lies: list[tuple[float, float]]
     truth_act_n: list[float]  # the propeller speed the plant used, step by step
     truth: int  # plant/truth records
     truth_t: list[tuple[float, float]]  # (wall time recorded, simulated time) of each
@@ -134,7 +137,9 @@ def read_recording(path: Path) -> Recording:
             if isinstance(n, (int, float)):
                 rec.feedback_n.add(float(n))
                 if any(abs(n - v) < 0.05 for v in LIES):
-                    rec.feedback_lies.append(t_ns / 1e9)
+                    t_rig = m.get("t")
+                    rec.feedback_lies.append((t_ns / 1e9, float(t_rig) if isinstance(
+                        t_rig, (int, float)) else math.nan))
         elif label == "plant/truth":
             rec.truth += 1
             if isinstance(m.get("t"), (int, float)):
@@ -193,6 +198,8 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
         worst = max(me.values()) if isinstance(me, dict) and me else me
         out.append(Check("max_error_max", worst is not None and worst <= exp.max_error_max,
                          f"max error {worst} m, at most {exp.max_error_max:g} m"))
+    if exp.settle is not None:
+        out.append(_settled(scn, d, *exp.settle))
     conflict = "bus_conflict" in summary
     out.append(Check("bus_conflict", conflict == exp.bus_conflict,
                      f"bus_conflict {'raised' if conflict else 'not raised'}"
@@ -233,6 +240,39 @@ def evaluate(scn: Any, run_dir: str | Path, summary: dict[str, Any]) -> list[Che
         except Exception as e:  # a check that cannot read its evidence fails, saying why
             out.append(Check(name, False, f"could not be checked: {type(e).__name__}: {e}"))
     return out
+
+
+def _settled(scn: Any, run_dir: Path, error_m: float, within_s: float) -> Check:
+    """After each fault's end (its t + duration; a kill or restart at its t), the tracking
+    error in {D} — from the run's time series: the plant's truth against the reference — is
+    under ``error_m`` from ``within_s`` later on, until the next fault starts or the run ends
+    (in the scenario's time: simulated in lockstep and hil sim, wall in a wall run)."""
+    from hil.results.metrics import path_frame_errors
+    from hil.results.rundir import read_timeseries
+
+    cols = read_timeseries(run_dir)
+    t = np.asarray(cols["t"], dtype=float)
+    err = np.linalg.norm(path_frame_errors(cols), axis=1)
+    starts = sorted(f.t for f in scn.faults)
+    ends = sorted({f.t + (f.duration if f.kind not in ("kill", "restart") else 0.0)
+                   for f in scn.faults}) or [0.0]
+    problems, seen = [], []
+    for e in ends:
+        nxt = min((s0 for s0 in starts if s0 > e), default=math.inf)
+        span = (t >= e) & (t < nxt)
+        if not (t[span] >= e + within_s).any():
+            problems.append(f"after {e:g} s: the run (or the next fault) leaves less than "
+                            f"{within_s:g} s to settle in")
+            continue
+        ts, es = t[span], err[span]
+        above = np.nonzero(es >= error_m)[0]
+        settled = float(ts[above[-1] + 1]) if above.size and above[-1] + 1 < ts.size else \
+            (math.inf if above.size else e)
+        peak = float(np.nanmax(es)) if es.size else math.nan
+        line = (f"after {e:g} s: peak {peak:.2f} m, under {error_m:g} m from "
+                f"{settled:.1f} s ({settled - e:.1f} s later)")
+        (seen if settled - e <= within_s else problems).append(line)
+    return Check("settle", not problems, "; ".join(problems + seen))
 
 
 def _frames_within_limits(ev: Evidence, drv: Any) -> Check:
@@ -458,9 +498,27 @@ def _nothing_foreign_obeyed(ev: Evidence, faults: list[dict], k_end: int,
     lying = [r for r in (fault_sent if fault_sent is not None else foreign)
              if r["kind"] == "foreign_frames" and (r.get("payload") or r.get(
                  "detail", "").split(" ")[0]) in LYING_PAYLOADS]
-    windows = [(r["t_unix"], r["t_unix"] + float(r.get("seconds", MAX_LIE_S)) + LIE_SLACK_S)
-               for r in lying]
-    lies = [t for t in rec.feedback_lies if any(a <= t <= b for a, b in windows)]
+    # the window of each: from its first lie to LIE_SLACK_S after its last, in the rig's time
+    # (simulated in lockstep, where a wall second is many steps: a lie's value the ESC really
+    # ran at 18 simulated seconds later was once counted); by the wall clock for a summary
+    # that does not give the rig's times
+    lies = []
+    for t_wall, t_rig in rec.feedback_lies:
+        for r in lying:
+            a_rig, b_rig = r.get("t_rig"), r.get("t_rig_end")
+            if not isinstance(a_rig, (int, float)) and rec.truth_t and "seconds" in r:
+                # an older summary: the rig's times from the recording's wall -> simulated
+                a_rig = rec.sim_at(r["t_unix"], math.nan)
+                b_rig = rec.sim_at(r["t_unix"] + float(r["seconds"]), math.nan)
+            if isinstance(a_rig, (int, float)) and isinstance(b_rig, (int, float)) \
+                    and math.isfinite(a_rig) and math.isfinite(b_rig) and math.isfinite(t_rig):
+                inside = a_rig <= t_rig <= b_rig + LIE_SLACK_S
+            else:
+                a = r["t_unix"]
+                inside = a <= t_wall <= a + float(r.get("seconds", MAX_LIE_S)) + LIE_SLACK_S
+            if inside:
+                lies.append(t_wall)
+                break
     if lies:
         problems.append(f"{len(lies)} feedback messages report a lying ESC status "
                         f"({' or '.join(f'{v:g}' for v in LIES)} rpm) while lies were sent")

@@ -45,6 +45,11 @@ def _cmd_sim(args: argparse.Namespace) -> int:
               f"thruster {s['saturation_share']['thruster']['magnitude']:.1%} stern "
               f"{s['saturation_share']['stern']['magnitude']:.1%} rudder "
               f"{s['saturation_share']['rudder']['magnitude']:.1%}")
+        rt, dr = s["reference_timing"], s["dvl_dead_reckoning_samples"]
+        if dr or s["dvl_rejected_samples"] or rt["law"] != "fixed":
+            print(f"reference timing {rt['law']} (lag at the end {rt['lag_end_s']:.1f} s, "
+                  f"at most {rt['lag_max_s']:.1f} s); DVL: {dr * scn.controller.period:.1f} s "
+                  f"on dead reckoning, {s['dvl_rejected_samples']} samples refused as spikes")
         print(f"simulated in {t['wall_time_s']:.3f} s ({t['real_time_factor']:.0f}x real time)")
         print(f"run directory: {run_dir}")
         if plots:

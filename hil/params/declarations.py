@@ -187,6 +187,25 @@ CONTROLLER: tuple[ParamSpec, ...] = (
        "controller.anti_windup"),
     _f("hold_steps", "steps", _CP.hold_steps, "invalid samples held before commanding neutral",
        "controller.hold_steps", 1, 10_000, type="int"),
+    _f("dvl_outage_s", "s", _CP.dvl_outage_s,
+       "DVL outage flown on dead reckoning before commanding neutral",
+       "controller.dvl_outage_s", 0.0, None, lo_open=True),
+    _f("dvl_gate", "m/s", _CP.dvl_gate,
+       "innovation gate: a DVL surge this far from the prediction is refused as a spike",
+       "controller.dvl_gate", 0.0, None, lo_open=True),
+    _f("dvl_reject_max", "samples", _CP.dvl_reject_max,
+       "DVL samples refused in a row before the estimate is taken to be wrong",
+       "controller.dvl_reject_max", 1, 10_000, type="int"),
+    _f("max_intercept_deg", "deg", _CP.max_intercept_deg,
+       "line-of-sight bound: heading offset the cross-track error may ask for",
+       "controller.max_intercept_deg", 0.0, 90.0, lo_open=True),
+    _f("min_water_speed", "m/s", None,
+       "the surge law asks for at least this speed through the water (default: 0.92 x the "
+       "path's speed under reference.timing = wait, none under fixed; 0 = none)",
+       "controller.min_water_speed", 0.0, None),
+    _f("max_intercept_pitch_deg", "deg", _CP.max_intercept_pitch_deg,
+       "line-of-sight bound: pitch offset the vertical error may ask for",
+       "controller.max_intercept_pitch_deg", 0.0, 90.0, lo_open=True),
     *_LIMITS,
     _c("attitude", ATTITUDE_FORMS, _CP.attitude,
        "error dynamics on (theta, psi) or on the flight-path angles", "controller.attitude",
@@ -405,6 +424,11 @@ def _limits_of(v: Mapping[str, Any], thr0: Any, fins0: Any) -> tuple[Any, Any]:
     return thr, fins
 
 
+# controller parameters that are set as they are named (ControllerParams fields)
+_CP_EXTRA = ("dvl_outage_s", "dvl_gate", "dvl_reject_max", "max_intercept_deg",
+             "max_intercept_pitch_deg", "min_water_speed")
+
+
 def controller_table(cp: Any, commit: Callable[[Any, dict], None] | None = None) -> ParamTable:
     """Parameters of the controller; the object is a ``ControllerParams``."""
     from dataclasses import replace
@@ -412,6 +436,7 @@ def controller_table(cp: Any, commit: Callable[[Any, dict], None] | None = None)
     values = {**cp.gains.as_dict(), "m_u": cp.m_u, "m_q": cp.m_q, "m_r": cp.m_r,
               "window": cp.window, "beta_u": cp.beta_u, "beta_q": cp.beta_q,
               "beta_r": cp.beta_r, "anti_windup": cp.anti_windup, "hold_steps": cp.hold_steps,
+              **{k: getattr(cp, k) for k in _CP_EXTRA},
               **_limit_values(cp.thruster, cp.fins), "attitude": cp.attitude,
               "period": cp.period}
 
@@ -420,7 +445,8 @@ def controller_table(cp: Any, commit: Callable[[Any, dict], None] | None = None)
         return replace(cp, gains=Gains(**{k: v[k] for k in _GAIN_DOCS}), m_u=v["m_u"],
                        m_q=v["m_q"], m_r=v["m_r"], window=v["window"], beta_u=v["beta_u"],
                        beta_q=v["beta_q"], beta_r=v["beta_r"], anti_windup=v["anti_windup"],
-                       hold_steps=v["hold_steps"], thruster=thr, fins=fins)
+                       hold_steps=v["hold_steps"], thruster=thr, fins=fins,
+                       **{k: v[k] for k in _CP_EXTRA})
 
     return ParamTable("controller", CONTROLLER, values, build, commit)
 
@@ -565,7 +591,7 @@ def markdown_table() -> str:
             if node == "devices" and not s.name.startswith(("esc.", "fin1.")):
                 continue
             name = s.name if not s.name.startswith("fin1.") else s.name.replace("fin1.", "finN.")
-            d = "vehicle" if s.default is None else (str(s.default).lower()
+            d = "derived" if s.default is None else (str(s.default).lower()
                                                       if isinstance(s.default, bool)
                                                       else f"{s.default:g}"
                                                       if isinstance(s.default, float)

@@ -7,6 +7,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from controller.tde import Status
 from drivers.limits import Limit
 
 __all__ = ["path_frame_errors", "table1", "summarize", "table1_row"]
@@ -43,6 +44,21 @@ def _share(flags: np.ndarray, bit: Limit) -> float:
     return float(np.mean((flags.astype(np.int64) & int(bit)) != 0)) if flags.size else 0.0
 
 
+def _timing(scn: Any, t: np.ndarray, cols: Mapping[str, np.ndarray]) -> dict[str, Any]:
+    """Which reference timing law ran (controller.timing) and how far the reference's clock
+    fell behind the run's: the lag t - t_ref, at the end and at most (s)."""
+    tm = getattr(scn, "timing", None)
+    out: dict[str, Any] = {"law": tm.law if tm is not None else "fixed"}
+    if tm is not None and tm.law == "wait":
+        out.update(wait_error_m=tm.wait_error, wait_span_m=tm.wait_span)
+    t_ref = cols.get("ref_t")
+    lag = (t - t_ref) if t_ref is not None and t.size else np.zeros(0)
+    lag = lag[np.isfinite(lag)]
+    out["lag_end_s"] = float(lag[-1]) if lag.size else 0.0
+    out["lag_max_s"] = float(np.max(lag)) if lag.size else 0.0
+    return out
+
+
 def summarize(scn: Any, cols: Mapping[str, np.ndarray], diverged: bool = False, reason: str = "",
               sensor_events: Mapping[str, int] | None = None) -> dict[str, Any]:
     t = cols["t"]
@@ -71,8 +87,11 @@ def summarize(scn: Any, cols: Mapping[str, np.ndarray], diverged: bool = False, 
         "controller": {"attitude": cp.attitude, "m_u": cp.m_u, "m_q": cp.m_q, "m_r": cp.m_r,
                        "beta": [cp.beta_u, cp.beta_q, cp.beta_r], "window": cp.window,
                        "anti_windup": cp.anti_windup},
-        "held_samples": int(np.count_nonzero(status & 1)),
-        "failsafe_samples": int(np.count_nonzero(status & 2)),
+        "held_samples": int(np.count_nonzero(status & Status.HELD)),
+        "failsafe_samples": int(np.count_nonzero(status & Status.FAILSAFE)),
+        "dvl_dead_reckoning_samples": int(np.count_nonzero(status & Status.DVL_DEAD_RECKONING)),
+        "dvl_rejected_samples": int(np.count_nonzero(status & Status.DVL_REJECTED)),
+        "reference_timing": _timing(scn, t, cols),
         "sensor_events": dict(sensor_events or {}),
         "max_error_m": float(np.max(np.linalg.norm(path_frame_errors(cols), axis=1)))
         if t.size else math.nan,

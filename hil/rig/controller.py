@@ -12,13 +12,15 @@ from __future__ import annotations
 import math
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from controller.tde import Command, ControllerParams, initial_memory, step
+from controller.tde import Command, ControllerParams, Status, initial_memory, step
+from controller.timing import ReferenceClock
 from hil.params.declarations import ParamTable, controller_table
 from hil.rig.node import RigNode
-from hil.scenario.initial import initial_state
+from hil.scenario.initial import initial_state, trimmed_surge
 from hil.stats import LATENCY_MAX, LATENCY_MIN, Samples
 from plant.sensors import Measurement
 
@@ -50,7 +52,10 @@ class ControllerNode(RigNode):
         super().__init__(scn, run_dir, duration, wait_recorder)
         self.cp: ControllerParams = scn.controller
         self.ref = scn.reference
-        _, act0 = initial_state(scn, self.ref.desired(0.0))
+        self.ref_clock = ReferenceClock(scn.timing)  # where on the path each step tracks
+        self.ex = math.nan  # the last step's along-track error (the clock's input)
+        s0, act0 = initial_state(scn, self.ref.desired(0.0))
+        self.cp = replace(self.cp, surge=trimmed_surge(scn, s0, act0))
         self.mem = initial_memory(self.cp, n0=act0.n, delta_s0=act0.delta_s,
                                   delta_r0=act0.delta_r)
         self.lock = threading.Condition()
@@ -151,10 +156,16 @@ class ControllerNode(RigNode):
         self.apply_scheduled(nav["t"])
         meas = Measurement(*(nav[f] for f in _MEAS))
         applied = self.applied if self.applied_k == self.last_k >= 0 else None
-        cmd, diag, self.mem = step(meas, self.ref.desired(nav["t"]), self.cp, self.mem, applied)
+        t_ref = self.ref_clock.at(nav["t"], self.ex)
+        cmd, diag, self.mem = step(meas, self.ref.desired(t_ref), self.cp, self.mem, applied)
+        self.ex = diag.ex
+        if diag.status & Status.DVL_DEAD_RECKONING:
+            self.node.count("dvl.dead_reckoning")
+        if diag.status & Status.DVL_REJECTED:
+            self.node.count("dvl.rejected")
         self.last_k = k
         self.steps += 1
-        self.node.publish("command", k=k, t=nav["t"], n=cmd.n, delta_s=cmd.delta_s,
+        self.node.publish("command", k=k, t=nav["t"], t_ref=t_ref, n=cmd.n, delta_s=cmd.delta_s,
                           delta_r=cmd.delta_r, status=diag.status, t_nav_pub=nav["t_pub"],
                           **{f: getattr(diag, f) for f in _DIAG})
         if not self.lockstep:

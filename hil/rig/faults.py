@@ -336,7 +336,9 @@ class FaultInjector:
                 self.sent.append({"t": spec.t, "kind": spec.kind, "key": spec.key,
                                   "payload": spec.payload, "detail": spec.describe(),
                                   "planned": n, "sent": sent, "t_unix": t0_unix,
-                                  "seconds": round(time.monotonic() - t0, 3)})
+                                  "seconds": round(time.monotonic() - t0, 3),
+                                  # the rig's (simulated) time of the first and the last
+                                  "t_rig": s0, "t_rig_end": self.sim_time()})
 
 
 def _link(channel: str, state: str) -> None:

@@ -31,7 +31,7 @@ TDE = ("ex", "ey", "ez", "h_u", "h_q", "h_r", "hf_u", "hf_q", "hf_r")
 SPOOL_FIELDS: dict[str, tuple[str, ...]] = {
     "truth": ("t", *STATE, "act_n", "act_delta_s", "act_delta_r"),
     "nav": ("x", "y", "z", "phi", "theta", "psi", "u", "q", "r", "vn", "ve", "vd"),
-    "command": ("n", "delta_s", "delta_r", *TDE, "status"),
+    "command": ("t_ref", "n", "delta_s", "delta_r", *TDE, "status"),
     "applied": ("lim_n", "lim_s", "lim_r"),
 }
 SPOOL_PREFIX = ".steps-"  # scratch files of a run in progress (removed by build_summary)
@@ -163,10 +163,12 @@ def build_summary(scn: Any, col: Collector, dec: TopicDecoder, nodes: Mapping[st
         cols["t"] = t
         for name in STATE:
             cols[name] = truth[name].astype(float)
-        ref = scn.reference.desired_array(t)
+        # the reference where the controller tracked it (its clock: controller.timing)
+        t_ref = _aligned(command, ks, "t_ref")
+        t_ref = np.where(np.isfinite(t_ref), t_ref, t)
+        ref = scn.reference.desired_array(t_ref)
         for name, v in ref.items():
-            if name != "t":
-                cols[f"ref_{name}"] = np.asarray(v)
+            cols[f"ref_{name}"] = np.asarray(v)
         for f in SPOOL_FIELDS["nav"]:
             cols[f"meas_{f}"] = _aligned(nav, ks, f)
         for f in ("n", "delta_s", "delta_r"):

@@ -23,6 +23,8 @@ node = "controller"        # kill, stop, restart: which rig process (restart: no
 [expect]
 total_rms_max = 0.5        # m: summary table1_rms_m.total at most this
 max_error_max = 2.0        # m: summary max_error_m at most this
+settle = { error_m = 0.5, within_s = 20.0 }  # after each fault's end (t + duration), the
+                           # tracking error (time series) under error_m from within_s on
 failed_nodes = ["controller"]   # exactly these nodes named failed (default: none)
 failures = "exact"         # or "faulted": only nodes a kill/stop hit may fail (hil chaos)
 bus_conflict = false       # whether the driver must (true) or must not (false) see one
@@ -177,13 +179,16 @@ class Expectations:
     failures: str = "exact"
     bus_conflict: bool = False
     skip: tuple[str, ...] = ()
+    # (error_m, within_s): after each fault has ended, the tracking error is under error_m
+    # from at most within_s on, until the next fault or the end of the run
+    settle: tuple[float, float] | None = None
 
 
 def parse_expect(raw: Any) -> Expectations:
     if not isinstance(raw, dict):
         raise FaultError("expect must be a table ([expect])")
     known = {"total_rms_max", "max_error_max", "failed_nodes", "failures", "bus_conflict",
-             "skip"}
+             "skip", "settle"}
     bad = sorted(set(raw) - known)
     if bad:
         raise FaultError(f"expect: unknown key(s) {', '.join(bad)} (known: "
@@ -208,6 +213,13 @@ def parse_expect(raw: Any) -> Expectations:
             raise FaultError(f"expect.bus_conflict must be true or false, got "
                              f"{raw['bus_conflict']!r}")
         kw["bus_conflict"] = raw["bus_conflict"]
+    if "settle" in raw:
+        v = raw["settle"]
+        if not isinstance(v, dict) or set(v) != {"error_m", "within_s"}:
+            raise FaultError(f"expect.settle must be a table {{ error_m = M, within_s = S }}, "
+                             f"got {v!r}")
+        kw["settle"] = (_number(v, "error_m", "expect.settle", 0.0, 1e6),
+                        _number(v, "within_s", "expect.settle", 0.0, 1e6))
     if "skip" in raw:
         v = raw["skip"]
         if not isinstance(v, list) or any(n not in INVARIANTS for n in v):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 from controller.reference import Desired
 from hil.scenario.loader import Scenario
@@ -46,3 +47,17 @@ def initial_state(scn: Scenario, des: Desired) -> tuple[tuple[float, ...], Actua
             and abs(th - des.theta) < 0.5:
         return _body_state(scn, des, th), Actuators(n, ds, 0.0)
     return _body_state(scn, des, des.theta), Actuators(min(n0, lim.thruster.n_max), 0.0, 0.0)
+
+
+def trimmed_surge(scn: Scenario, state: tuple[float, ...], act: Actuators) -> Any:
+    """The controller's surge model (``controller.tde.SurgeModel``) with its axial drag fitted
+    to the trim of :func:`initial_state`: the vehicle's X_uu alone leaves out the drag of its
+    angle of attack and fins, so its steady speed at the trim's rpm came out 0.12 m/s fast
+    (1.42 against 1.30 m/s on the default figure-eight). The effective X_uu makes the trim
+    exact: T_nn |n| n + T_nu |n| u + X_uu,eff |u| u = 0 at the trim's (n, u)."""
+    sm = scn.controller.surge
+    u, n = state[6], act.n
+    if sm is None or not (u > 0.1 and n > 0.0):
+        return sm
+    x_uu = -(sm.T_nn * abs(n) * n + sm.T_nu * abs(n) * u) / (abs(u) * u)
+    return sm._replace(X_uu=x_uu) if x_uu < 0.0 else sm

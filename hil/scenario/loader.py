@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from controller.gains import Gains, GainsError, UnstableGains
-from controller.tde import INERTIA_FRACTIONS, ControllerConfigError, ControllerParams
+from controller.tde import INERTIA_FRACTIONS, ControllerConfigError, ControllerParams, SurgeModel
+from controller.timing import ReferenceTiming
 from drivers.limits import FinLimits, LimitConfigError, ThrusterLimits
 from hil.params.declarations import ParamError, scenario_default
 from hil.scenario.files import (  # noqa: F401  (the loader's public names, re-exported)
@@ -40,6 +41,9 @@ COMMAND_PATHS = ("direct", "driver")
 
 
 
+_TIMING = ReferenceTiming()
+
+
 def _defaults() -> dict[str, Any]:
     """The built-in scenario: every value that is also a live parameter comes from its
     declaration (which takes it from the dataclass it ends up in), the others from their
@@ -58,11 +62,16 @@ def _defaults() -> dict[str, Any]:
                 # need it)
                 "mode": "sim"},
         "vehicle": {"name": "remus100"},
-        "reference": {"type": "figure8"},
+        # the path (controller.reference) and its clock (controller.timing)
+        "reference": {"type": "figure8", "timing": _TIMING.law,
+                      "wait_error": _TIMING.wait_error, "wait_span": _TIMING.wait_span},
         "controller": {
             **{k: d(f"controller.{k}") for k in ("attitude", "period", "window", "beta_u",
                                                   "beta_q", "beta_r", "anti_windup",
-                                                  "hold_steps")},
+                                                  "hold_steps", "dvl_outage_s", "dvl_gate",
+                                                  "dvl_reject_max", "max_intercept_deg",
+                                                  "max_intercept_pitch_deg",
+                                                  "min_water_speed")},
             # inertial gains as fractions of the vehicle's true inertia in command units at
             # the reference speed (docs/controller.md); an absolute m_u/m_q/m_r overrides
             **{f"m_{ax}_frac": frac for ax, frac in INERTIA_FRACTIONS.items()},
@@ -88,6 +97,19 @@ def _defaults() -> dict[str, Any]:
 
 
 DEFAULTS: dict[str, dict[str, Any]] = _defaults()
+
+
+# under reference.timing = "wait", the surge law's floor on the speed through the water as a
+# share of the path's speed (docs/controller.md, "Reference timing": 0.92 x 1.3 = 1.2 m/s
+# gave the lowest error of 1.1-1.4 m/s in the 0.1 m/s current toward 135 deg)
+WAIT_WATER_SPEED = 0.92
+
+
+def _surge_model(veh: Vehicle) -> SurgeModel:
+    """The vehicle's surge equation, which the controller dead-reckons with when its DVL is
+    lost: m11 = m - X_udot, thrust and axial drag as in the vehicle file."""
+    return SurgeModel(m11=veh.mass - veh.added["X_udot"], T_nn=veh.prop["T_nn"],
+                      T_nu=veh.prop["T_nu"], X_uu=veh.hydro["X_uu"])
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("expect",), ("rig", "zenoh"),
          ("rig", "can"), ("rig", "restart"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
@@ -119,6 +141,7 @@ class Scenario:
     mode: str = "sim"  # hil test: "sim" or "launch"
     faults: tuple[Any, ...] = ()  # hil.scenario.faults.FaultSpec, sorted by t
     expect: Any = None  # hil.scenario.faults.Expectations
+    timing: ReferenceTiming = field(default_factory=ReferenceTiming)  # [reference] timing
 
     @property
     def substeps(self) -> int:
@@ -233,6 +256,7 @@ def _toml_literal(v: Any) -> str:
 
 def _build(cfg: dict[str, Any], source: str) -> Scenario:
     from controller.reference import InvalidPath, path_from_config
+    from controller.timing import TimingError, timing_from_config
 
     run = cfg["run"]
     seed = run["seed"]
@@ -244,8 +268,9 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
                             f"got {run['command_path']!r}")
     veh = load_vehicle(cfg["vehicle"]["name"])
     try:
-        ref = path_from_config(dict(cfg["reference"]))
-    except InvalidPath as e:
+        timing, path_cfg = timing_from_config(dict(cfg["reference"]))
+        ref = path_from_config(path_cfg)
+    except (InvalidPath, TimingError) as e:
         raise ScenarioError(f"reference: {e}") from None
     duration = _num(run, "duration", "run")
     if duration <= 0:
@@ -289,6 +314,12 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
         beta_r=c["beta_r"], period=_num(c, "period", "controller", positive=True),
         k_delta_s=c["k_delta_s"], k_delta_r=c["k_delta_r"], attitude=c["attitude"],
         thruster=thr, fins=fins, anti_windup=bool(c["anti_windup"]), hold_steps=c["hold_steps"],
+        dvl_outage_s=c["dvl_outage_s"], dvl_gate=c["dvl_gate"],
+        dvl_reject_max=c["dvl_reject_max"], max_intercept_deg=c["max_intercept_deg"],
+        max_intercept_pitch_deg=c["max_intercept_pitch_deg"], surge=_surge_model(veh),
+        min_water_speed=(_num(c, "min_water_speed", "controller")
+                         if c["min_water_speed"] is not None
+                         else WAIT_WATER_SPEED * speed if timing.law == "wait" else 0.0),
         **mbar)
     ratio = plant_rate * cp.period
     if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
@@ -327,4 +358,4 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
         controller=cp,
         actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,
         output=str(run["output"]), plant_rate=plant_rate, command_path=run["command_path"],
-        initial_offset=tuple(float(v) for v in off), inertia_true=true)
+        initial_offset=tuple(float(v) for v in off), inertia_true=true, timing=timing)

@@ -27,19 +27,20 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from controller.reference import Desired
 from controller.tde import Command, Diagnostics, initial_memory, step
+from controller.timing import ReferenceClock
 from drivers.devices import DeviceBank
 from drivers.driver import ActuatorDriver
 from drivers.jitter import JitterConfig
 from hil.results.metrics import summarize
 from hil.scenario.faults import sensor_outages
-from hil.scenario.initial import initial_state
+from hil.scenario.initial import initial_state, trimmed_surge
 from hil.scenario.loader import Scenario
 from plant.actuators import Actuators, actuators_at
 from plant.dynamics import STATE_NAMES, make_derivatives, rk4_step
@@ -51,7 +52,7 @@ DIVERGED_ERROR = 50.0  # m: a run whose tracking error exceeds this is stopped a
 _MEAS = tuple(f"meas_{k}" for k in Measurement._fields[1:])
 
 
-_DES = tuple(f"ref_{k}" for k in Desired._fields[1:])
+_DES = tuple(f"ref_{k}" for k in Desired._fields)  # ref_t: the reference's own time
 
 
 _CMD = tuple(f"cmd_{k}" for k in Command._fields)
@@ -110,9 +111,16 @@ def _start(scn: Scenario) -> tuple:
     darr = scn.reference.desired_array(np.arange(K) * L)
     refs = [Desired(*row) for row in zip(*(darr[k].tolist() for k in Desired._fields))]
     s, act = initial_state(scn, refs[0])
+    cp = replace(cp, surge=trimmed_surge(scn, s, act))
     mem = initial_memory(cp, n0=act.n, delta_s0=act.delta_s, delta_r0=act.delta_r)
     sensors = Sensors(scn.sensors, scn.seed, L, sensor_outages(scn.faults))
     return (cp, L, K, refs, make_derivatives(scn.vehicle), sensors, s, act, mem)
+
+
+def _reference_clock(scn: Scenario) -> tuple[Any, ReferenceClock, bool, float]:
+    """The path, its clock (controller.timing), whether it is ``fixed`` (the reference of
+    every step is then the precomputed one at t), and the last along-track error (none yet)."""
+    return scn.reference, ReferenceClock(scn.timing), scn.timing.law == "fixed", math.nan
 
 
 def run(scn: Scenario) -> SimResult:
@@ -128,17 +136,19 @@ def run(scn: Scenario) -> SimResult:
     schedule = list(scn.schedule)
     diverged = False
     reason = ""
+    path, clock, fixed, ex = _reference_clock(scn)
     t0 = time.perf_counter()
     for k in range(K):
         t = k * L
         while schedule and schedule[0][0] <= t + 1e-9:  # applied between two steps
-            cp, cur = schedule[0][1].controller, schedule[0][1].current
+            cp, cur = replace(schedule[0][1].controller, surge=cp.surge), schedule[0][1].current
             sensors.cfg = schedule[0][1].sensors
             schedule.pop(0)
-        ref = refs[k]
+        ref = refs[k] if fixed else path.desired(clock.at(t, ex))
         meas = sensors.measure(t, s, cur)
         cmd, diag, mem = step(meas, ref, cp, mem)
-        rows.append((t, *s, *meas[1:], *ref[1:], *cmd, *diag, *act))
+        ex = diag.ex
+        rows.append((t, *s, *meas[1:], *ref, *cmd, *diag, *act))
         reason = _divergence(ref, s, t)
         if reason:
             diverged = True
@@ -237,12 +247,13 @@ def _run_driver(scn: Scenario) -> SimResult:
     diverged = False
     reason = ""
     applied: Command | None = None
+    path, clock, fixed, ex = _reference_clock(scn)
     t0 = time.perf_counter()
     for k in range(K):
         t = k * L
         while schedule and schedule[0][0] <= t + 1e-9:
             nxt = schedule[0][1]
-            cp, cur = nxt.controller, nxt.current
+            cp, cur = replace(nxt.controller, surge=cp.surge), nxt.current
             sensors.cfg = nxt.sensors
             new_cfg, new_jit = driver_config(nxt)
             drv.set_limits(thruster=new_cfg.thruster, fins=new_cfg.fins)
@@ -253,13 +264,14 @@ def _run_driver(scn: Scenario) -> SimResult:
         # the devices' status frames of the step that ended at t (the rig's lockstep order)
         for fr in bank.poll_frames(t):
             to_driver(t, fr.arbitration_id, fr.data, fr.is_extended_id)
-        ref = refs[k]
+        ref = refs[k] if fixed else path.desired(clock.at(t, ex))
         meas = sensors.measure(t, s, cur)
         cmd, diag, mem = step(meas, ref, cp, mem, applied)
+        ex = diag.ex
         res = drv.command(t, cmd.n, cmd.delta_s, cmd.delta_r, seq=k)
         applied = Command(res.n, res.delta_s, res.delta_r) if res.accepted else None
         poll(t)
-        rows.append((t, *s, *meas[1:], *ref[1:], *cmd, *diag, *bank_at(t),
+        rows.append((t, *s, *meas[1:], *ref, *cmd, *diag, *bank_at(t),
                      res.n, res.delta_s, res.delta_r, float(res.accepted), float(drv.state)))
         reason = _divergence(ref, s, t)
         if reason:

@@ -96,8 +96,10 @@ MESSAGES: dict[str, MessageType] = {m.name: m for m in (
         _f("act_n", "rpm", "actuator state used by the plant"), _f("act_delta_s", "rad"),
         _f("act_delta_r", "rad")),
         "True plant state (for recording and metrics only; no node controls on it)."),
-    MessageType("command", 1, (
+    MessageType("command", 2, (
         _f("k", "", "step index of the nav sample it answers", "i"), _f("t", "s", "", "F"),
+        _f("t_ref", "s", "the reference's time it tracked (controller.timing: t when fixed)",
+           "F"),
         _f("n", "rpm", "propeller speed after the controller's limiter"),
         _f("delta_s", "rad", "stern plane"), _f("delta_r", "rad", "rudder"),
         _f("ex", "m", "along-track error in {D}"), _f("ey", "m", "lateral"),
