@@ -367,11 +367,13 @@ def _dead_reckon(meas: MeasurementLike, p: ControllerParams, dr: DeadReckoning, 
         vn, ve, vd = meas.vn, meas.ve, meas.vd
         if _isfinite(vn) and _isfinite(ve) and _isfinite(vd):
             tn, te, td = vn - uw * bx, ve - uw * by, vd - uw * bz
-        else:  # the paper's form needs only the surge: the current along the body x axis
+        else:  # the paper's form needs only the surge: the current along the body x axis;
+            # the ground velocity is the measured surge plus the current across the axis
             du = meas.u - u_pred
             tn, te, td = cn + du * bx, ce + du * by, cd + du * bz
-            vn, ve, vd = (uw + du) * bx + tn - du * bx, (uw + du) * by + te - du * by, \
-                (uw + du) * bz + td - du * bz
+            cb = cn * bx + ce * by + cd * bz
+            vn, ve, vd = (meas.u * bx + cn - cb * bx, meas.u * by + ce - cb * by,
+                          meas.u * bz + cd - cb * bz)
         cn += k * (tn - cn)
         ce += k * (te - ce)
         cd += k * (td - cd)

@@ -117,14 +117,23 @@ class BackendSuite:
         tx, rx = make_bus(), make_bus()
         tx.send(0x101, b"\x01")
         first = rx.recv(5.0)
-        tx.send(0x102, b"\x02")
-        t_sent = time.monotonic()
-        time.sleep(0.5)  # the subject: half a second in which nobody reads
-        late = rx.recv(5.0)
-        waited = time.monotonic() - t_sent
-        assert first is not None and late is not None and late.arbitration_id == 0x102
-        assert 0.45 <= late.age <= waited + 0.05, (late.age, waited)
-        assert 0.0 <= first.age < late.age
+        assert first is not None and 0.0 <= first.age < 0.45
+        # Linux turns its receive timestamps on a moment after the first socket asks (a
+        # deferred work item): a datagram that arrives before then is stamped when it is
+        # read. So up to three tries; each must be consistent, one must show the wait.
+        ages = []
+        for i in range(3):
+            tx.send(0x102 + i, b"\x02")
+            t_sent = time.monotonic()
+            time.sleep(0.5)  # the subject: half a second in which nobody reads
+            late = rx.recv(5.0)
+            waited = time.monotonic() - t_sent
+            assert late is not None and late.arbitration_id == 0x102 + i
+            assert 0.0 <= late.age <= waited + 0.05, (late.age, waited)
+            ages.append(late.age)
+            if late.age >= 0.45:
+                break
+        assert max(ages) >= 0.45, ages
 
     def test_order_preserved(self, make_bus):
         tx, rx = make_bus(), make_bus()

@@ -675,7 +675,9 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     assert c["rx.bad_checksum"] == 0 and c["rx.accepted"] > 0
     cap = read_capture(tmp_path / "can.log")
     cap_dec = FrameDecoder()
-    assert all(cap_dec.decode(x.arbitration_id, x.data, x.t) is not None for x in cap)
+    bad = [(i, x) for i, x in enumerate(cap)
+           if cap_dec.decode(x.arbitration_id, x.data, x.t) is None]
+    assert not bad, (bad[:5], len(cap), dict(cap_dec.counters))
     sent = [(x.arbitration_id, x.data) for x in cap if not x.is_rx]
     heard = [(fr.arbitration_id, fr.data) for _, fr in frames
              if fr.arbitration_id in driver_ids]

@@ -221,7 +221,9 @@ class Frame(NamedTuple):
     ``arbitration_id``, ``data`` (0..8 bytes), ``is_extended_id``; ``is_rx`` False for
     frames this node sent (captures); ``age``: how long a received frame had waited before it
     was read (s, by the kernel's or the bus's arrival timestamp; 0.0 where unknown) — a
-    stalled reader finds its queue that old."""
+    stalled reader finds its queue that old. (Linux switches its receive timestamps on a
+    moment after the first socket asks for them; a frame that arrives before then is stamped
+    as it is read: its age is 0, as without timestamps.)"""
 
     t: float
     arbitration_id: int
