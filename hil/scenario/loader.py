@@ -110,6 +110,8 @@ def _surge_model(veh: Vehicle) -> SurgeModel:
     lost: m11 = m - X_udot, thrust and axial drag as in the vehicle file."""
     return SurgeModel(m11=veh.mass - veh.added["X_udot"], T_nn=veh.prop["T_nn"],
                       T_nu=veh.prop["T_nu"], X_uu=veh.hydro["X_uu"])
+
+
 _FREE = {("controller", "gains"), ("sensors",), ("reference",), ("expect",), ("rig", "zenoh"),
          ("rig", "can"), ("rig", "restart"),
          ("rig", "driver"), ("rig", "jitter"), ("rig", "devices")}  # validated downstream
