@@ -555,7 +555,7 @@ def test_cli_replay_keeps_timing(tmp_path, capsys):
     (["send", "800#00"], "out of range"),
     (["send", "ESC_Command", "RPM_Setpoint=1000"], "missing signals"),
     (["send", "NoSuchMessage"], "unknown message"),
-    (["send", "100#00", "--bus", "channel=239.1.2.3"], "ff01::"),
+    (["send", "100#00", "--bus", "channel=fe80::1"], "ff01::"),
     (["dump", "--bus", "chanel=x", "--count", "1"], "unknown bus option 'chanel'"),
     (["dump", "--bus", "bitrate"], "KEY=VALUE"),
     (["decode", "/nonexistent/cap.log"], "no capture file"),
