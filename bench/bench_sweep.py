@@ -33,11 +33,20 @@ def _load() -> str:
     return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def _sweep(spec: SweepSpec) -> tuple[float, object]:
+class _Done:
+    """What the benchmark keeps of a sweep whose directory is gone: its info and rows."""
+
+    def __init__(self, res: object) -> None:
+        self.info = res.info  # type: ignore[attr-defined]
+        self.points = res.points  # type: ignore[attr-defined]
+        self.rows = res.rows  # type: ignore[attr-defined]
+
+
+def _sweep(spec: SweepSpec) -> tuple[float, _Done]:
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
         res = execute(spec, Path(d) / "sweep", progress=False, plots=True)
-        return time.perf_counter() - t0, res
+        return time.perf_counter() - t0, _Done(res)
 
 
 def _single(sets: list[str]) -> dict:

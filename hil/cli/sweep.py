@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from typing import Any
 
 __all__ = ["add_parser"]
@@ -11,7 +12,7 @@ __all__ = ["add_parser"]
 
 def add_parser(sub: Any) -> None:
     p = sub.add_parser("sweep", help="Monte-Carlo sweep: a scenario over a grid x N seeds")
-    p.add_argument("scenario", nargs="?", default="figure8",
+    p.add_argument("scenario", nargs="?", default=None,
                    help="scenario TOML file or built-in name (default: figure8)")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="runs per grid point, with seeds FIRST..FIRST+N-1 (default 1)")
@@ -23,7 +24,13 @@ def add_parser(sub: Any) -> None:
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario value for every run (repeatable)")
     p.add_argument("--jobs", "-j", type=int, default=0, metavar="J",
-                   help="worker processes (default: one per core)")
+                   help="worker processes of the local pool (default: one per core)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on the Dask cluster of this scheduler (default: the scenario's "
+                        "[sweep] scheduler; \"\" or none: the local pool)")
+    p.add_argument("--resume", metavar="DIR",
+                   help="go on with the sweep in DIR: run only the rows it lacks, with its "
+                        "scenario, grid, --set and seeds (from DIR/sweep.json)")
     p.add_argument("--out", help="sweep directory (default: <run.output>/<name>-sweep-<time>)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -41,25 +48,55 @@ def _label(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def _cmd_sweep(args: argparse.Namespace) -> int:
-    import json
+def _spec(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The sweep's spec and its run directory: from the arguments, or from --resume DIR."""
+    from pathlib import Path
 
     from hil.results.rundir import make_run_dir
     from hil.scenario.loader import ScenarioError, load_scenario, parse_overrides
-    from hil.sim.sweep import SweepSpec, execute, parse_grid
-    from hil.transport.messages import json_safe
+    from hil.sim.sweep import SweepSpec, parse_grid, resume_spec
 
+    if args.resume:
+        given = [flag for flag, v in (("SCENARIO", args.scenario), ("--grid", args.grid),
+                                      ("--set", args.set), ("--out", args.out),
+                                      ("--seeds", args.seeds != 1),
+                                      ("--first-seed", args.first_seed != 1)) if v]
+        if given:
+            raise ScenarioError(f"--resume takes the sweep from DIR/sweep.json: do not give "
+                                f"{', '.join(given)}")
+        return resume_spec(args.resume, jobs=args.jobs), Path(args.resume)
     if args.seeds < 1:
         raise ScenarioError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:
         raise ScenarioError(f"--first-seed must be >= 0, got {args.first_seed}")
-    spec = SweepSpec(scenario=args.scenario, overrides=tuple(args.set or ()),
+    scenario = args.scenario or "figure8"
+    spec = SweepSpec(scenario=scenario, overrides=tuple(args.set or ()),
                      grid=parse_grid(args.grid or ()),
                      seeds=tuple(range(args.first_seed, args.first_seed + args.seeds)),
                      jobs=args.jobs)
-    base = load_scenario(args.scenario, parse_overrides(list(spec.overrides)))
-    run_dir = make_run_dir(base.output, f"{base.name}-sweep", args.out)
-    res = execute(spec, run_dir, progress=not args.quiet, plots=not args.no_plots)
+    base = load_scenario(scenario, parse_overrides(list(spec.overrides)))
+    return spec, make_run_dir(base.output, f"{base.name}-sweep", args.out)
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    import json
+
+    from hil.scenario.loader import load_scenario, parse_overrides
+    from hil.sim.cluster import ClusterError
+    from hil.sim.sweep import execute
+    from hil.transport.messages import json_safe
+
+    spec, run_dir = _spec(args)
+    scheduler = args.scheduler
+    if scheduler is None:
+        scheduler = load_scenario(spec.scenario,
+                                  parse_overrides(list(spec.overrides))).sweep_scheduler
+    try:
+        res = execute(spec, run_dir, progress=not args.quiet, plots=not args.no_plots,
+                      scheduler=scheduler, resume=bool(args.resume))
+    except ClusterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(json_safe({"run_dir": str(run_dir), **res.info,
                                     "points": res.points}), indent=2, default=str))
@@ -67,11 +104,16 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         info = res.info
         t = info["timing"]
         agg = t['aggregate_real_time_factor']
-        print(f"sweep {args.scenario}: {info['runs_done']}/{info['runs_planned']} runs "
+        where = (f"on the Dask cluster at {info['scheduler']} ({len(info['workers'])} "
+                 f"worker{'s' * (len(info['workers']) != 1)}, {info['jobs']} threads)"
+                 if info["scheduler"] else
+                 f"on {info['jobs']} worker{'s' * (info['jobs'] != 1)}")
+        resumed = (f", {info['runs_resumed']} of them from before (--resume)"
+                   if info["runs_resumed"] else "")
+        print(f"sweep {spec.scenario}: {info['runs_done']}/{info['runs_planned']} runs "
               f"({len(res.points)} grid point{'s' * (len(res.points) != 1)} x {len(spec.seeds)} "
               f"seed{'s' * (len(spec.seeds) != 1)}) in "
-              f"{t['wall_time_s']:.1f} s on {info['jobs']} worker{'s' * (info['jobs'] != 1)} "
-              f"({_fmt(agg and round(agg))}x "
+              f"{t['wall_time_s']:.1f} s {where}{resumed} ({_fmt(agg and round(agg))}x "
               f"real time in aggregate); ok {info['ok']}, diverged {info['diverged']}, "
               f"error {info['error']}" + ("  INTERRUPTED" if info["interrupted"] else ""))
         keys = [a.key for a in spec.grid]

@@ -34,10 +34,27 @@ from plant.sensors import SensorConfig, SensorConfigError
 from plant.vehicle import Vehicle, VehicleError, load_vehicle
 
 __all__ = ["Scenario", "ScenarioError", "load_scenario", "builtin_scenarios", "resolve_path",
-           "parse_overrides", "DEFAULTS", "COMMAND_PATHS"]
+           "parse_overrides", "DEFAULTS", "COMMAND_PATHS", "check_scheduler",
+           "SCHEDULER_SCHEMES"]
 
 
 COMMAND_PATHS = ("direct", "driver")
+# Dask's comm schemes (distributed.comm): a scheduler address is SCHEME://HOST:PORT
+SCHEDULER_SCHEMES = ("tcp", "tls", "ws", "wss", "ucx", "inproc")
+
+
+def check_scheduler(address: Any, where: str = "sweep.scheduler") -> str:
+    """A Dask scheduler address (``tcp://HOST:PORT``), or "" for none; raises ScenarioError."""
+    if not isinstance(address, str):
+        raise ScenarioError(f"{where} must be a string (\"tcp://HOST:PORT\" or \"\"), got "
+                            f"{address!r}")
+    if address == "":
+        return address
+    scheme, sep, rest = address.partition("://")
+    if not sep or scheme not in SCHEDULER_SCHEMES or not rest:
+        raise ScenarioError(f"{where} must be SCHEME://HOST:PORT with SCHEME one of "
+                            f"{', '.join(SCHEDULER_SCHEMES)}, got {address!r}")
+    return address
 
 
 
@@ -93,6 +110,9 @@ def _defaults() -> dict[str, Any]:
         "expect": {},
         # the multi-process rig (hil launch / hil node); see hil/scenario/rig.py RigConfig
         "rig": rig,
+        # hil sweep: "" runs on a pool of this machine's cores, "tcp://HOST:PORT" on the Dask
+        # cluster of that scheduler (hil/sim/cluster.py)
+        "sweep": {"scheduler": ""},
     }
 
 
@@ -144,6 +164,7 @@ class Scenario:
     faults: tuple[Any, ...] = ()  # hil.scenario.faults.FaultSpec, sorted by t
     expect: Any = None  # hil.scenario.faults.Expectations
     timing: ReferenceTiming = field(default_factory=ReferenceTiming)  # [reference] timing
+    sweep_scheduler: str = ""  # [sweep] scheduler: hil sweep's Dask scheduler ("" = none)
 
     @property
     def substeps(self) -> int:
@@ -354,8 +375,9 @@ def _build(cfg: dict[str, Any], source: str) -> Scenario:
     if rig_faults and run["mode"] != "launch":
         raise ScenarioError(f"[[fault]] of kind {', '.join(rig_faults)} needs the rig: set "
                             f"run.mode = \"launch\" (hil sim takes sensor faults only)")
+    scheduler = check_scheduler(cfg["sweep"]["scheduler"])
     return Scenario(
-        mode=run["mode"], faults=faults, expect=expect,
+        mode=run["mode"], faults=faults, expect=expect, sweep_scheduler=scheduler,
         rig=rig, name=str(run["name"]), source=source, raw=cfg, vehicle=veh, reference=ref,
         controller=cp,
         actuators=actuators, sensors=sensors, current=current, duration=duration, seed=seed,

@@ -1,4 +1,4 @@
-"""Monte-Carlo sweeps (``hil sweep``): a scenario over a grid of settings x N seeds, in process.
+"""Monte-Carlo sweeps (``hil sweep``): a scenario over a grid of settings x N seeds.
 
 Every run is an ordinary :func:`hil.sim.runner.run` of ``load_scenario(SCENARIO, overrides)``; its
 overrides (the sweep's ``--set`` values, then the grid point's values, then ``run.seed``) are
@@ -7,26 +7,34 @@ bit. On the ``driver`` command path the run seed is also the jitter schedule's s
 (``rig.jitter.seed``) unless the sweep sets that key itself: each seed then draws its own
 delays and drops.
 
-Runs go to a pool of worker processes (one per core by default). A run that diverges is
-recorded with ``status = "diverged"``, one that raises with ``status = "error"`` and the
-exception in ``reason``; neither is dropped. Ctrl-C (or SIGTERM) stops the pool and the rows
-finished so far are written as usual, with ``interrupted`` in ``sweep.json``.
+Runs go to a pool of worker processes on this machine (one per core by default), or, with a
+scheduler address (``--scheduler``, ``[sweep] scheduler``), to a Dask distributed cluster
+(:mod:`hil.sim.cluster`): the same :func:`run_task` either way, so the rows are the same. A run
+that diverges is recorded with ``status = "diverged"``, one that raises with
+``status = "error"`` and the exception in ``reason``; neither is dropped. Ctrl-C (or SIGTERM)
+stops the runs (cancels the cluster's outstanding tasks) and the rows finished so far are
+written as usual, with ``interrupted`` in ``sweep.json``.
+
+Rows go to disk as they finish and are not kept in memory (:mod:`hil.sim.sweep_store`); a
+sweep directory can be resumed (``resume=True``, ``hil sweep --resume DIR``): only the rows it
+lacks are run, with the spec and code it was started with (:func:`resume_spec` checks both).
 
 Files of a sweep directory:
 
-- ``runs.csv`` / ``runs.parquet``: one row per run (:data:`RUN_COLUMNS` after the grid keys);
-  ``runs.csv`` also grows row by row while the sweep runs;
+- ``runs.csv`` / ``runs.parquet``: one row per run (:data:`RUN_COLUMNS` after the grid keys),
+  sorted by index; ``runs.csv`` also grows row by row while the sweep runs, and ``parts/``
+  holds the finished rows as Parquet until the end;
 - ``points.csv`` / ``points.parquet``: per grid point, the run counts and mean, p5, p50, p95
   and max of each of :data:`STAT_METRICS` over the runs that completed without diverging;
-- ``sweep.json``: the sweep's settings, counts, timing; ``scenario.toml``: the resolved
-  scenario of the first run;
+- ``sweep.json``: the sweep's settings (what ``--resume`` reads), the code's fingerprint,
+  counts, timing (written at the start with ``state = "running"``); ``scenario.toml``: the
+  resolved scenario of the first run;
 - ``rms_vs_<key>.png`` per grid key and ``rms_distribution.png``.
 
 No numpy batching of vehicles: a batched integrator would not give the single runs' numbers
 bit for bit (operation order, vectorised transcendental functions), and rows that match
 ``hil sim`` exactly are the contract.
 """
-
 from __future__ import annotations
 
 import csv
@@ -36,6 +44,7 @@ import math
 import os
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,11 +56,19 @@ from drivers.driver import CHANNELS
 from drivers.limits import Limit
 from hil.options import parse_value
 from hil.scenario.loader import ScenarioError, load_scenario, parse_overrides
-from hil.stats import percentile
+from hil.sim.sweep_report import (
+    STAT_COLUMNS,
+    STAT_METRICS,
+    STATISTICS,
+    StatColumns,
+    summarise,
+    write_plots,
+)
+from hil.sim.sweep_store import RowStore, column_types, csv_value, read_rows
 
 __all__ = ["GridAxis", "SweepSpec", "RunTask", "SweepResult", "parse_grid", "run_task",
-           "point_summary", "execute", "write_plots", "RUN_COLUMNS", "STAT_METRICS",
-           "STATISTICS"]
+           "point_summary", "execute", "write_plots", "spec_record", "resume_spec",
+           "RUN_COLUMNS", "STAT_METRICS", "STATISTICS"]
 
 _LIMIT_NAMES = tuple(f.name.lower() for f in Limit if f and f is not Limit.NONFINITE)
 _SAT_CHANNELS = ("thruster", "stern", "rudder")
@@ -72,10 +89,6 @@ RUN_COLUMNS: tuple[str, ...] = (
     "held_samples", "failsafe_samples", "dvl_dropouts", "dvl_glitches",
     "duration_s", "samples", "wall_s", "cpu_s", "overrides",
 )
-STAT_METRICS = ("rms_along_m", "rms_lateral_m", "rms_vertical_m", "rms_total_m", "max_error_m",
-                "chatter_rudder_deg", "chatter_stern_deg", "sat_thruster_magnitude",
-                "sat_stern_magnitude", "sat_rudder_magnitude")
-STATISTICS = ("mean", "p5", "p50", "p95", "max")
 # rig keys that act in process (on the driver path); other rig.* keys are for the rig only
 _DRIVER_KEYS = ("rig.jitter.", "rig.driver.", "rig.devices.")
 
@@ -193,6 +206,9 @@ class SweepSpec:
         if "run.seed" in keys:
             raise ScenarioError("run.seed is set by the sweep: use --seeds N and --first-seed")
         for a in self.grid:
+            if a.key.startswith("sweep."):
+                raise ScenarioError(f"--grid {a.key}: sweep.* keys say how the sweep runs, "
+                                    "not what a run does")
             if a.key.startswith("rig.") and not a.key.startswith(_DRIVER_KEYS):
                 raise ScenarioError(
                     f"--grid {a.key}: has no effect in process (only rig.jitter.*, "
@@ -254,7 +270,7 @@ def _empty_row(task: RunTask) -> dict[str, Any]:
     return row
 
 
-def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
+def run_task(scenario: str | dict[str, Any], task: RunTask) -> dict[str, Any]:
     """Run one task; always returns its row (``status`` ok | diverged | error), never raises
     an ``Exception`` (KeyboardInterrupt passes)."""
     from hil.sim.runner import run
@@ -272,10 +288,11 @@ def run_task(scenario: str, task: RunTask) -> dict[str, Any]:
 
 
 _SEED_KEYS = ("run.seed", "rig.jitter.seed")
-_cache: dict[str, Any] = {}
+_cache: dict[str, Any] = {}  # one scenario, per worker process (its threads share it)
+_cache_lock = threading.Lock()
 
 
-def _scenario_for(scenario: str, task: RunTask) -> Any:
+def _scenario_for(scenario: str | dict[str, Any], task: RunTask) -> Any:
     """``load_scenario(scenario, task.overrides)``. Runs of one grid point differ only in the
     seed keys the sweep sets (:data:`_SEED_KEYS`), so the point's scenario is loaded once per
     worker (the path's arc-length tables take most of a load) and given each run's seed:
@@ -288,11 +305,13 @@ def _scenario_for(scenario: str, task: RunTask) -> Any:
              if _set_key(i) in _SEED_KEYS}
     rest = tuple(i for i in task.overrides if _set_key(i) not in _SEED_KEYS)
     key = json.dumps([scenario, rest, sorted(seeds)])
-    base = _cache.get(key)
+    with _cache_lock:
+        base = _cache.get(key)
     if base is None:
         base = load_scenario(scenario, parse_overrides(list(task.overrides)))
-        _cache.clear()
-        _cache[key] = base
+        with _cache_lock:
+            _cache.clear()
+            _cache[key] = base
     seed = int(seeds["run.seed"])
     js = int(seeds["rig.jitter.seed"]) if "rig.jitter.seed" in seeds else None
 
@@ -347,37 +366,19 @@ def _metrics(s: Mapping[str, Any], cols: Mapping[str, np.ndarray]) -> dict[str, 
 # --------------------------------------------------------------------------- summaries
 
 
-def _stats(values: Sequence[float]) -> dict[str, float | None]:
-    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
-    if a.size == 0:
-        return dict.fromkeys(STATISTICS)
-    s = sorted(a.tolist())
-    p5, p50, p95 = (percentile(s, q, presorted=True) for q in (0.05, 0.5, 0.95))
-    return {"mean": float(a.mean()), "p5": p5, "p50": p50, "p95": p95, "max": float(a.max())}
-
-
 def point_summary(rows: Sequence[Mapping[str, Any]], grid: Sequence[GridAxis],
                   n_points: int | None = None) -> list[dict[str, Any]]:
-    """Per grid point: its values, run counts by status, and :data:`STATISTICS` of each of
-    :data:`STAT_METRICS` over its ``ok`` runs (diverged and failed runs only counted)."""
-    by_point: dict[int, list[Mapping[str, Any]]] = {}
+    """Per grid point of ``rows``: its values, run counts by status, and :data:`STATISTICS`
+    of each of :data:`STAT_METRICS` over its ``ok`` runs (diverged and failed runs only
+    counted); every point ``0 .. n_points-1`` when given, else the points of the rows."""
+    first: dict[int, Mapping[str, Any]] = {}
     for r in rows:
-        by_point.setdefault(int(r["point"]), []).append(r)
-    out = []
-    for p in sorted(by_point) if n_points is None else range(n_points):
-        rs = by_point.get(p, [])
-        ok = [r for r in rs if r["status"] == "ok"]
-        d: dict[str, Any] = {"point": p}
-        if rs:
-            d.update({a.key: rs[0][a.key] for a in grid})
-        d.update(runs=len(rs), ok=len(ok),
-                 diverged=sum(r["status"] == "diverged" for r in rs),
-                 error=sum(r["status"] == "error" for r in rs))
-        for m in STAT_METRICS:
-            for k, v in _stats([r[m] for r in ok]).items():
-                d[f"{m}_{k}"] = v
-        out.append(d)
-    return out
+        first.setdefault(int(r["point"]), r)
+    ids = range(n_points) if n_points is not None else sorted(first)
+    points = [tuple((a.key, first[p][a.key]) for a in grid) if p in first else None
+              for p in range(max(ids, default=-1) + 1)]
+    out = summarise(StatColumns.of_rows(rows), grid, points)
+    return [out[p] for p in ids]
 
 
 # --------------------------------------------------------------------------- files
@@ -388,15 +389,7 @@ def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[
         w = csv.writer(fh)
         w.writerow(columns)
         for r in rows:
-            w.writerow(_csv_value(r[c]) for c in columns)
-
-
-def _csv_value(v: Any) -> Any:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ""
-    return v
+            w.writerow(csv_value(r[c]) for c in columns)
 
 
 def _write_parquet(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> None:
@@ -412,33 +405,17 @@ def _write_parquet(path: Path, rows: Sequence[Mapping[str, Any]], columns: Seque
     pq.write_table(pa.table(data), path, compression="zstd")
 
 
-class _RowLog:
-    """``runs.csv`` written row by row as runs finish (rewritten sorted at the end)."""
-
-    def __init__(self, path: Path, columns: Sequence[str]) -> None:
-        self.columns = list(columns)
-        self._fh = open(path, "w", newline="")
-        self._w = csv.writer(self._fh)
-        self._w.writerow(self.columns)
-        self._fh.flush()
-
-    def add(self, row: Mapping[str, Any]) -> None:
-        self._w.writerow(_csv_value(row[c]) for c in self.columns)
-        self._fh.flush()
-
-    def close(self) -> None:
-        self._fh.close()
-
-
 # --------------------------------------------------------------------------- progress
 
 
 class Progress:
     """A one-line progress bar with ETA on ``stream`` (redrawn on a terminal, a line per 10 %
-    otherwise)."""
+    otherwise); the ETA is the rate of the rows finished so far (futures completed, on a
+    cluster) over the rows left."""
 
-    def __init__(self, total: int, stream: Any = None, width: int = 28) -> None:
+    def __init__(self, total: int, stream: Any = None, width: int = 28, start: int = 0) -> None:
         self.total = total
+        self.start = start  # done before this sweep began (a resumed sweep): not in the ETA
         self.stream = sys.stderr if stream is None else stream
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.width = width
@@ -450,7 +427,8 @@ class Progress:
         el = time.monotonic() - self.t0
         frac = done / self.total if self.total else 1.0
         fill = int(round(frac * self.width))
-        eta = el / done * (self.total - done) if done else math.nan
+        new = done - self.start
+        eta = el / new * (self.total - done) if new > 0 else math.nan
         eta_s = "--" if not math.isfinite(eta) else f"{eta:.0f} s"
         extra = f", {bad} diverged/failed" if bad else ""
         return (f"[{'#' * fill}{'.' * (self.width - fill)}] {done}/{self.total} "
@@ -476,12 +454,18 @@ class Progress:
 @dataclass
 class SweepResult:
     run_dir: Path
-    rows: list[dict[str, Any]]
     points: list[dict[str, Any]]
     interrupted: bool
     wall_s: float
     info: dict[str, Any]
     plots: list[Path]
+    grid: tuple[GridAxis, ...] = ()
+
+    @property
+    def rows(self) -> list[dict[str, Any]]:
+        """Every row, read from ``runs.parquet`` (by index; list-valued grid keys decoded)."""
+        types = column_types((), {a.key: a.values for a in self.grid})
+        return read_rows(self.run_dir, [k for k, t in types.items() if t == "json"])
 
 
 def _ignore_sigint() -> None:
@@ -507,26 +491,118 @@ def _pool_context() -> Any:
     return mp.get_context("fork" if "fork" in methods else methods[0])
 
 
+def _scenario_digest(scenario: str) -> str:
+    import hashlib
+
+    from hil.scenario.files import read_scenario
+
+    data, _ = read_scenario(scenario)
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def spec_record(spec: SweepSpec) -> dict[str, Any]:
+    """What ``sweep.json`` keeps of the spec, for ``--resume``: the scenario (a file as its
+    absolute path, with a digest of its contents), the --set items, the grid as given, the
+    seeds."""
+    scenario = spec.scenario
+    if Path(scenario).is_file():
+        scenario = str(Path(scenario).resolve())
+    return {"scenario": scenario, "scenario_sha256": _scenario_digest(spec.scenario),
+            "set": list(spec.overrides),
+            "grid_args": [f"{a.key}={','.join(a.texts)}" for a in spec.grid],
+            "seeds": list(spec.seeds)}
+
+
+def resume_spec(run_dir: str | Path, jobs: int = 0) -> SweepSpec:
+    """The spec of the sweep in ``run_dir`` (its ``sweep.json``), checked: the scenario file
+    is unchanged and this machine runs the code the sweep started with (else
+    :class:`ScenarioError` saying what differs)."""
+    from hil.sim.cluster import fingerprint
+
+    path = Path(run_dir) / "sweep.json"
+    try:
+        info = json.loads(path.read_text())
+        rec = {k: info[k] for k in ("scenario", "scenario_sha256", "set", "grid_args",
+                                    "seeds")}
+    except FileNotFoundError:
+        raise ScenarioError(f"--resume {run_dir}: no sweep.json there (not a sweep "
+                            "directory)") from None
+    except (ValueError, KeyError) as e:
+        raise ScenarioError(f"--resume {run_dir}: sweep.json is not a sweep's ({e})") from None
+    spec = SweepSpec(rec["scenario"], overrides=tuple(rec["set"]),
+                     grid=parse_grid(rec["grid_args"]), seeds=tuple(rec["seeds"]), jobs=jobs)
+    if _scenario_digest(spec.scenario) != rec["scenario_sha256"]:
+        raise ScenarioError(f"--resume {run_dir}: the scenario {spec.scenario} changed since "
+                            "the sweep started (its rows would mix two scenarios)")
+    then, now = info.get("fingerprint") or {}, fingerprint()
+    diff = sorted(k for k in now if k != "commit" and then.get(k) != now[k])
+    if diff:
+        what = ", ".join(f"{k} {then.get(k)!r} -> {now[k]!r}" for k in diff)
+        raise ScenarioError(f"--resume {run_dir}: the sweep's rows were made by other code "
+                            f"({what}); resume with that code or start a new sweep")
+    return spec
+
+
+def _write_info(run_dir: Path, info: Mapping[str, Any]) -> None:
+    from hil.transport.messages import json_safe
+
+    tmp = run_dir / "sweep.json.tmp"
+    tmp.write_text(json.dumps(json_safe(dict(info)), indent=2) + "\n")
+    os.replace(tmp, run_dir / "sweep.json")
+
+
 def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
             stream: Any = None, plots: bool = True,
-            on_row: Callable[[dict[str, Any]], None] | None = None) -> SweepResult:
-    """Run every task of ``spec`` into ``run_dir`` (created); see the module docstring."""
+            on_row: Callable[[dict[str, Any]], None] | None = None, *,
+            scheduler: str = "", resume: bool = False) -> SweepResult:
+    """Run every task of ``spec`` into ``run_dir`` (created) on this machine's pool, or on
+    the Dask cluster of ``scheduler``; ``resume`` runs only the rows ``run_dir`` lacks (see
+    the module docstring). Raises :class:`hil.sim.cluster.ClusterError` when the cluster
+    cannot run the sweep (before any run, or when a worker with other code joins: then the
+    finished rows are kept, and ``resume`` goes on)."""
     from hil.results.rundir import write_scenario
+    from hil.sim import cluster
 
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     tasks = spec.prepare()
-    first = load_scenario(spec.scenario, parse_overrides(list(tasks[0].overrides)))
-    write_scenario(run_dir, first.raw)
-    grid_keys = [a.key for a in spec.grid]
-    columns = grid_keys + [c for c in RUN_COLUMNS if c not in grid_keys]
-    log = _RowLog(run_dir / "runs.csv", columns)
-    rows: list[dict[str, Any]] = []
-    interrupted = False
-    workers = min(spec.workers, len(tasks))
-    _warm_up(tasks, spec.scenario)
-    bar = Progress(len(tasks), stream) if progress else None
+    record = spec_record(spec)
+    if resume and not (run_dir / "sweep.json").exists():
+        raise ScenarioError(f"--resume {run_dir}: no sweep.json there (not a sweep directory)")
+    client = cluster.connect(scheduler) if scheduler else None
+    try:
+        threads, names = cluster.cluster_threads(client) if client else (0, [])
+        run_dir.mkdir(parents=True, exist_ok=True)
+        first = load_scenario(spec.scenario, parse_overrides(list(tasks[0].overrides)))
+        write_scenario(run_dir, first.raw)
+        grid_keys = [a.key for a in spec.grid]
+        columns = grid_keys + [c for c in RUN_COLUMNS if c not in grid_keys]
+        types = column_types(RUN_COLUMNS, {a.key: a.values for a in spec.grid})
+        store = RowStore(run_dir, columns, types, len(tasks), resume=resume)
+        base_info = {**record, "fingerprint": cluster.fingerprint(),
+                     "scheduler": scheduler or None, "workers": names or None,
+                     "jobs": threads if client else min(spec.workers, len(tasks)),
+                     "runs_planned": len(tasks)}
+        _write_info(run_dir, {**base_info, "state": "running", "runs_done": store.count})
+        return _run(spec, run_dir, tasks, store, client, base_info, t_start, progress, stream,
+                    plots, on_row)
+    finally:
+        if client is not None:
+            client.close()
+
+
+def _run(spec: SweepSpec, run_dir: Path, tasks: list[RunTask], store: RowStore, client: Any,
+         base_info: dict[str, Any], t_start: float, progress: bool, stream: Any, plots: bool,
+         on_row: Callable[[dict[str, Any]], None] | None) -> SweepResult:
+    from hil.sim import cluster
+
+    todo = [t for t in tasks if not store.has(t.index)]
+    workers = base_info["jobs"]
+    shipped = _shipped(spec.scenario) if client is not None else spec.scenario
+    spent = {"duration_s": 0.0, "wall_s": 0.0, "cpu_s": 0.0}  # of this session's rows
+    if client is None and todo:
+        _warm_up(todo, spec.scenario)
+    bar = Progress(len(tasks), stream, start=store.count) if progress else None
     old_term = signal.getsignal(signal.SIGTERM)
 
     def on_term(signum: int, frame: Any) -> None:  # noqa: ARG001
@@ -540,165 +616,106 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
     def take(row: dict[str, Any]) -> None:
         task = tasks[row["index"]]
         row.update(dict(task.params))
-        rows.append(row)
-        log.add(row)
-        if on_row is not None:
-            on_row(row)
+        if store.add(row):
+            for k in spent:
+                spent[k] += row[k] or 0.0
+            if on_row is not None:
+                on_row(row)
         if bar:
-            bar.update(len(rows), sum(r["status"] != "ok" for r in rows))
+            bar.update(store.count, store.bad)
 
+    interrupted = False
+    refused: str | None = None
     pool = None
     try:
-        if workers <= 1:
-            for task in tasks:
+        if client is not None:
+            cluster.run_tasks(client, run_task, todo,
+                              args_of=lambda t: (shipped, t), take=take,
+                              error_row=_error_row)
+        elif workers <= 1:
+            for task in todo:
                 take(run_task(spec.scenario, task))
-        else:
+        elif todo:
             from functools import partial
 
             pool = _pool_context().Pool(workers, initializer=_ignore_sigint)
-            for row in pool.imap_unordered(partial(run_task, spec.scenario), tasks):
+            for row in pool.imap_unordered(partial(run_task, spec.scenario), todo):
                 take(row)
             pool.close()
             pool.join()
             pool = None
     except KeyboardInterrupt:
         interrupted = True
+    except cluster.VersionMismatch as e:
+        refused = str(e)
     finally:
         if pool is not None:
             pool.terminate()
             pool.join()
         if in_main:
             signal.signal(signal.SIGTERM, old_term)
-        log.close()
+        store.close()
     t1 = time.perf_counter()
     wall = t1 - t0
     if bar:
-        bar.update(len(rows), sum(r["status"] != "ok" for r in rows), final=True)
-    rows.sort(key=lambda r: r["index"])
-    n_points = len(spec.points())
-    points = point_summary(rows, spec.grid, n_points)
-    _write_csv(run_dir / "runs.csv", rows, columns)
-    _write_parquet(run_dir / "runs.parquet", rows, columns)
+        bar.update(store.count, store.bad, final=True)
+    stats = StatColumns()
+    store.finish(stats.add, STAT_COLUMNS)
+    cols = stats.get()
+    point_values = spec.points()
+    points = summarise(cols, spec.grid, point_values)
     done_points = [p for p in points if p["runs"]]
+    grid_keys = [a.key for a in spec.grid]
     pcols = ["point", *grid_keys, "runs", "ok", "diverged", "error",
              *(f"{m}_{k}" for m in STAT_METRICS for k in STATISTICS)]
     _write_csv(run_dir / "points.csv", done_points, pcols)
     _write_parquet(run_dir / "points.parquet", done_points, pcols)
     t2 = time.perf_counter()
-    written = write_plots(run_dir, rows, spec.grid) if (plots and rows) else []
+    written = write_plots(run_dir, cols, spec.grid) if (plots and store.count) else []
     t3 = time.perf_counter()
-    sim_s = sum(r["duration_s"] or 0.0 for r in rows)
+    status = cols["status"]
+    ok = int(np.count_nonzero(status == "ok"))
     info = {
-        "scenario": spec.scenario, "set": list(spec.overrides),
-        "grid": {a.key: list(a.values) for a in spec.grid}, "seeds": list(spec.seeds),
-        "jobs": workers, "runs_planned": len(tasks), "runs_done": len(rows),
-        "ok": sum(r["status"] == "ok" for r in rows),
-        "diverged": sum(r["status"] == "diverged" for r in rows),
-        "error": sum(r["status"] == "error" for r in rows),
-        "interrupted": interrupted,
+        **base_info,
+        "state": "refused" if refused else "interrupted" if interrupted else "done",
+        "grid": {a.key: list(a.values) for a in spec.grid},
+        "runs_done": store.count, "runs_resumed": store.resumed,
+        "duplicates_dropped": store.duplicates, "ok": ok,
+        "diverged": int(np.count_nonzero(status == "diverged")),
+        "error": int(np.count_nonzero(status == "error")),
+        "interrupted": interrupted, "refused": refused,
         # wall_time_s: the runs (pool start to the last row); the phases around them apart
         "timing": {"wall_time_s": wall, "prepare_s": t0 - t_start, "write_s": t2 - t1,
-                   "plots_s": t3 - t2, "simulated_s": sim_s,
-                   "aggregate_real_time_factor": sim_s / wall if wall > 0 else None,
-                   "wall_s_in_runs": sum(r["wall_s"] or 0.0 for r in rows),
-                   "cpu_s_in_runs": sum(r["cpu_s"] or 0.0 for r in rows)},
+                   "plots_s": t3 - t2, "simulated_s": spent["duration_s"],
+                   "aggregate_real_time_factor": spent["duration_s"] / wall if wall > 0
+                   else None,
+                   "wall_s_in_runs": spent["wall_s"], "cpu_s_in_runs": spent["cpu_s"]},
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
     }
-    from hil.transport.messages import json_safe
+    _write_info(run_dir, info)
+    if refused:
+        raise cluster.ClusterError(f"{refused}; {store.count} of {len(tasks)} rows kept in "
+                                   f"{run_dir} (hil sweep --resume {run_dir} goes on)")
+    return SweepResult(run_dir, points, interrupted, wall, info, written, spec.grid)
 
-    (run_dir / "sweep.json").write_text(json.dumps(json_safe(info), indent=2) + "\n")
-    return SweepResult(run_dir, rows, points, interrupted, wall, info, written)
+
+def _shipped(scenario: str) -> str | dict[str, Any]:
+    """The scenario as the workers get it: a built-in by name (the workers' code is this
+    code), a file as its contents (the workers need not see this machine's files)."""
+    if Path(scenario).is_file():
+        from hil.scenario.files import read_scenario
+
+        return read_scenario(scenario)[0]
+    return scenario
+
+
+def _error_row(task: RunTask, exc: BaseException) -> dict[str, Any]:
+    row = _empty_row(task)
+    row.update(status="error", diverged=False, reason=f"{type(exc).__name__}: {exc}")
+    return row
 
 
 def _in_main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
-
-
-# --------------------------------------------------------------------------- plots
-
-_RMS = (("rms_along_m", "along-track"), ("rms_lateral_m", "lateral"),
-        ("rms_vertical_m", "vertical"), ("rms_total_m", "total"))
-
-
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _hashable(v: Any) -> str:
-    return json.dumps(v, sort_keys=True, default=str)
-
-
-def _label(v: Any) -> str:
-    return f"{v:g}" if isinstance(v, float) else str(v)
-
-
-def write_plots(run_dir: str | Path, rows: Sequence[Mapping[str, Any]],
-                grid: Sequence[GridAxis]) -> list[Path]:
-    """``rms_vs_<key>.png`` for each grid key (median and p5-p95 of each Table-1 RMS over the
-    seeds, one line per combination of the other keys, every run as a dot) and
-    ``rms_distribution.png`` (histograms over all completed runs)."""
-    run_dir = Path(run_dir)
-    plt = _plt()
-    out: list[Path] = []
-    ok = [r for r in rows if r["status"] == "ok"]
-    bad = len(rows) - len(ok)
-    for axis in grid:
-        others = [a for a in grid if a is not axis]
-        combos = sorted({_hashable(tuple(r[a.key] for a in others)) for r in ok})
-        if len(combos) > 8:  # too many lines: pool the other keys
-            others, combos = [], [_hashable(())]
-        xs = list(axis.values)
-        fig, axs = plt.subplots(2, 2, figsize=(10, 7), sharex=True)
-        for ax, (metric, title) in zip(axs.flat, _RMS):
-            for ci, combo in enumerate(combos):
-                sel = [r for r in ok if _hashable(tuple(r[a.key] for a in others)) == combo]
-                xv, med, lo, hi = [], [], [], []
-                for i, v in enumerate(xs):
-                    vals = [r[metric] for r in sel if r[axis.key] == v]
-                    if not vals:
-                        continue
-                    st = _stats(vals)
-                    x = float(v) if axis.numeric else float(i)
-                    xv.append(x)
-                    med.append(st["p50"])
-                    lo.append(st["p5"])
-                    hi.append(st["p95"])
-                    ax.plot([x] * len(vals), vals, ".", color=f"C{ci}", alpha=0.25, ms=4)
-                name = ", ".join(f"{a.key}={_label(c)}" for a, c in zip(others, json.loads(combo)))
-                ax.plot(xv, med, "-o", color=f"C{ci}", lw=1.5, ms=4,
-                        label=(name or "median") + " (p5-p95 band)")
-                ax.fill_between(xv, lo, hi, color=f"C{ci}", alpha=0.15)
-            ax.set_title(f"{title} RMS")
-            ax.set_ylabel("m")
-            ax.grid(alpha=0.3)
-            if not axis.numeric:
-                ax.set_xticks(range(len(xs)), [_label(v) for v in xs])
-        for ax in axs[1]:
-            ax.set_xlabel(axis.key)
-        axs[0, 0].legend(fontsize=7)
-        fig.suptitle(f"Table-1 RMS vs {axis.key} ({len(ok)} runs"
-                     + (f"; {bad} diverged/failed, not shown" if bad else "") + ")", fontsize=10)
-        p = run_dir / f"rms_vs_{axis.key.replace('.', '_')}.png"
-        fig.savefig(p, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        out.append(p)
-    fig, axs = plt.subplots(2, 2, figsize=(10, 7))
-    for ax, (metric, title) in zip(axs.flat, _RMS):
-        vals = [r[metric] for r in ok]
-        if vals:
-            ax.hist(vals, bins=min(30, max(5, len(vals) // 3)), color="C0", alpha=0.8)
-        ax.set_title(f"{title} RMS over {len(vals)} runs")
-        ax.set_xlabel("m")
-        ax.grid(alpha=0.3)
-    p = run_dir / "rms_distribution.png"
-    fig.savefig(p, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    out.append(p)
-    return out
