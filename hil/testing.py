@@ -14,7 +14,10 @@ from __future__ import annotations
 import fcntl
 import os
 import random
+import signal
 import socket
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,7 +26,7 @@ from typing import IO, Any, Callable, Mapping, TypeVar
 from hil.transport.can.config import unique_udp_channel
 
 __all__ = ["reserve_ports", "free_tcp_base", "free_udp_port", "isolated_rig", "as_sets",
-           "wait_for", "process_gone", "can_flood"]
+           "wait_for", "process_gone", "can_flood", "DaskCluster"]
 
 T = TypeVar("T")
 
@@ -158,3 +161,83 @@ def can_flood(can: Mapping[str, Any], load: float, seconds: float, seed: int = 0
         took = time.monotonic() - t0
     return {"frames": frames, "bits": bits, "seconds": took,
             "load": bits / took / base.bitrate if took > 0 else 0.0}
+
+
+class DaskCluster:
+    """A Dask scheduler and named workers on 127.0.0.1, each a process of the distributed
+    package's own CLI (``dask scheduler``, ``dask worker --no-nanny``, one thread each), with
+    their logs in ``tmp``; ended by PID (:meth:`stop`, :meth:`close`)."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.port = reserve_ports(1)
+        self.address = f"tcp://127.0.0.1:{self.port}"
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self._client: Any = None
+        self._start("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(self.port),
+                                  "--no-dashboard"])
+
+    def _start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> None:
+        # `python -m dask ...` from the log folder: -m puts the working directory first on
+        # sys.path, which must not be a checkout other than the one the worker is given
+        log = open(self.tmp / f"{name}.log", "w")
+        self.procs[name] = subprocess.Popen([sys.executable, "-m", "dask", *argv], stdout=log,
+                                            stderr=subprocess.STDOUT, env=env, cwd=self.tmp,
+                                            start_new_session=True)
+        log.close()
+
+    @property
+    def client(self) -> Any:
+        """A client of the scheduler (made once, when first asked for)."""
+        from distributed import Client
+
+        if self._client is None:
+            self._client = wait_for(lambda: self._try_client(Client), 60.0,
+                                    f"the scheduler at {self.address}")
+        return self._client
+
+    def _try_client(self, Client: Any) -> Any:
+        try:
+            return Client(self.address, timeout="2s", set_as_default=False)
+        except (OSError, TimeoutError):
+            return None
+
+    def add_worker(self, name: str, pythonpath: str | Path | None = None) -> None:
+        """Start worker ``name`` (with ``pythonpath`` first on its path) and wait until the
+        scheduler has it."""
+        env = dict(os.environ)
+        if pythonpath is not None:
+            env["PYTHONPATH"] = str(pythonpath)
+        self._start(name, ["worker", self.address, "--host", "127.0.0.1", "--nthreads", "1",
+                           "--no-nanny", "--no-dashboard", "--name", name, "--death-timeout",
+                           "60"], env)
+        wait_for(lambda: name in self.workers(), 60.0, f"worker {name} at the scheduler")
+
+    def workers(self) -> dict[str, str]:
+        """Worker name -> address, as the scheduler knows them now."""
+        info = self.client.scheduler_info(n_workers=-1)["workers"]
+        return {str(w.get("name")): a for a, w in info.items()}
+
+    def stop(self, name: str, sig: int = signal.SIGTERM) -> None:
+        _end(self.procs.pop(name), sig)
+        if name != "scheduler" and self._client is not None:
+            wait_for(lambda: name not in self.workers(), 60.0, f"{name} gone from the scheduler")
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+        for name in [n for n in self.procs if n != "scheduler"] + ["scheduler"]:
+            if name in self.procs:
+                _end(self.procs.pop(name), signal.SIGTERM)
+
+
+def _end(p: "subprocess.Popen[bytes]", sig: int) -> None:
+    """Signal a process this module started (by its PID) and reap it; SIGKILL after 30 s."""
+    if p.poll() is None:
+        os.kill(p.pid, sig)
+    try:
+        p.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)

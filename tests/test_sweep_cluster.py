@@ -19,7 +19,7 @@ from hil.scenario.loader import ScenarioError
 from hil.sim import cluster
 from hil.sim.sweep import SweepSpec, execute, parse_grid, resume_spec
 from hil.sim.sweep_store import RowStore, column_types
-from hil.testing import reserve_ports, wait_for
+from hil.testing import DaskCluster, reserve_ports, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 # the acceptance's 16 runs: 2 grid points x 8 seeds, 30 s of the default scenario each
@@ -36,83 +36,9 @@ def _rows(out):
     return pq.read_table(Path(out) / "runs.parquet").to_pylist()
 
 
-class Cluster:
-    """A scheduler and named workers, each a process of the distributed package's CLI."""
-
-    def __init__(self, tmp: Path):
-        self.tmp = tmp
-        self.port = reserve_ports(1)
-        self.address = f"tcp://127.0.0.1:{self.port}"
-        self.procs: dict[str, subprocess.Popen] = {}
-        self._client = None
-        self._start("scheduler", ["dask", "scheduler", "--host", "127.0.0.1", "--port",
-                                  str(self.port), "--no-dashboard"])
-
-    def _start(self, name, argv, env=None):
-        log = open(self.tmp / f"{name}.log", "w")
-        self.procs[name] = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
-                                            env=env, start_new_session=True)
-        log.close()
-
-    @property
-    def client(self):
-        from distributed import Client
-
-        if self._client is None:
-            self._client = wait_for(lambda: self._try_client(Client), 60.0,
-                                    f"the scheduler at {self.address}")
-        return self._client
-
-    def _try_client(self, Client):
-        try:
-            return Client(self.address, timeout="2s", set_as_default=False)
-        except (OSError, TimeoutError):
-            return None
-
-    def add_worker(self, name, pythonpath=None):
-        env = dict(os.environ)
-        if pythonpath is not None:
-            env["PYTHONPATH"] = str(pythonpath)
-        self._start(name, ["dask", "worker", self.address, "--host", "127.0.0.1",
-                           "--nthreads", "1", "--no-nanny", "--no-dashboard", "--name", name,
-                           "--death-timeout", "60"], env)
-        wait_for(lambda: name in self.workers(), 60.0, f"worker {name} at the scheduler")
-
-    def workers(self):
-        info = self.client.scheduler_info(n_workers=-1)["workers"]
-        return {str(w.get("name")): a for a, w in info.items()}
-
-    def stop(self, name, sig=signal.SIGTERM):
-        p = self.procs.pop(name)
-        if p.poll() is None:
-            os.kill(p.pid, sig)
-        try:
-            p.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.kill(p.pid, signal.SIGKILL)
-            p.wait(timeout=30)
-        if name != "scheduler" and self._client is not None:
-            wait_for(lambda: name not in self.workers(), 60.0, f"{name} gone from the scheduler")
-
-    def close(self):
-        if self._client is not None:
-            self._client.close()
-            self._client = None
-        for name in [n for n in self.procs if n != "scheduler"] + ["scheduler"]:
-            if name in self.procs:
-                p = self.procs.pop(name)
-                if p.poll() is None:
-                    os.kill(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.kill(p.pid, signal.SIGKILL)
-                    p.wait(timeout=30)
-
-
 @pytest.fixture(scope="module")
 def dask_cluster(tmp_path_factory):
-    c = Cluster(tmp_path_factory.mktemp("dask"))
+    c = DaskCluster(tmp_path_factory.mktemp("dask"))
     try:
         c.add_worker("w1")
         c.add_worker("w2")
