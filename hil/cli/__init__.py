@@ -156,9 +156,11 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         over.setdefault("rig", {})["time_scale"] = args.time_scale
     if args.duration:
         over.setdefault("run", {})["duration"] = args.duration
+    if args.view is not None and not 0 < args.view <= 65535:
+        raise ValueError(f"--view PORT must be in [1, 65535], got {args.view}")
     scn = load_scenario(args.scenario, over)
     run_dir = make_run_dir(scn.output, f"{scn.name}-rig", args.out)
-    res = launch(scn, run_dir, progress=not args.quiet)
+    res = launch(scn, run_dir, progress=not args.quiet, view_port=args.view)
     s = res.summary
     if not args.no_plots and (run_dir / "timeseries.parquet").exists():
         from hil.results.report import write_report
@@ -240,6 +242,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
+    p.add_argument("--view", nargs="?", type=int, const=8765, metavar="PORT",
+                   help="serve the run to Foxglove with hil view beside the nodes, on "
+                        "ws://127.0.0.1:PORT (default 8765; its log: RUN_DIR/view.log)")
     _add_zenoh_arguments(p)
     p.set_defaults(func=_cmd_launch)
 
@@ -255,6 +260,8 @@ def _parser() -> argparse.ArgumentParser:
     add_vm_parser(sub)
     from hil.cli.sweep import add_parser as add_sweep_parser
     add_sweep_parser(sub)
+    from hil.cli.view import add_parser as add_view_parser
+    add_view_parser(sub)
     from hil.cli.test import add_chaos_parser
     from hil.cli.test import add_parser as add_test_parser
     add_test_parser(sub)

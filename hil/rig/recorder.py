@@ -14,7 +14,8 @@ from typing import Any, Callable, Iterator
 
 from hil.transport.messages import MESSAGES, json_safe
 
-__all__ = ["McapRecorder", "read_mcap"]
+__all__ = ["McapRecorder", "read_mcap", "message_schema", "CAN_TOPIC",
+           "CAN_SCHEMA_NAME", "CAN_SCHEMA", "CanRecords", "to_json"]
 
 # A chunk is closed (compressed, indexed, written and flushed to the OS) after CHUNK_S of
 # recording or CHUNK bytes, whichever comes first: a crash loses at most the last CHUNK_S
@@ -24,19 +25,55 @@ CHUNK_S = 1.0
 CHUNK = 1024 * 1024
 
 
-_CAN_SCHEMA = {"title": "hil.can_frame", "type": "object", "properties": {
+CAN_TOPIC = "/can"  # the channel of the CAN frames, DBC-decoded (hil view serves the same)
+CAN_SCHEMA_NAME = "hil.can_frame"
+CAN_SCHEMA = {"title": CAN_SCHEMA_NAME, "type": "object", "properties": {
     "id": {"type": "integer"}, "extended": {"type": "boolean"},
     "dlc": {"type": "integer"}, "data": {"type": "string"},
     "name": {"type": ["string", "null"]}, "signals": {"type": "object"}},
     "required": ["id", "dlc", "data"]}
 
 
-def _json(msg: dict[str, Any]) -> bytes:
+def message_schema(message_type: str) -> tuple[str, dict[str, Any]]:
+    """(schema name, JSON schema) of a registry message type's channel: the one source for
+    ``run.mcap`` and the live view (hil.rig.view), so a layout made on one works on the other."""
+    mt = MESSAGES[message_type]
+    return f"hil.{mt.name}.v{mt.version}", mt.json_schema()
+
+
+def to_json(msg: dict[str, Any]) -> bytes:
     """JSON of a decoded message; NaN/inf (not JSON) become null — walked only when present."""
     try:
         return json.dumps(msg, allow_nan=False).encode()
     except ValueError:
         return json.dumps(json_safe(msg)).encode()
+
+
+
+class CanRecords:
+    """CAN frames as the ``/can`` channel's records: decoded by the rig's DBC when one of its
+    (standard-id) frames; other protocols' frames (DroneCAN, VESC: extended ids) stay raw."""
+
+    def __init__(self) -> None:
+        self._decoder: Any = None
+
+    def __call__(self, arbitration_id: int, data: bytes,
+                 is_extended_id: bool = False) -> dict[str, Any]:
+        if self._decoder is None:
+            from drivers.codec import FrameDecoder
+
+            self._decoder = FrameDecoder()
+        name, signals = None, {}
+        try:
+            got = self._decoder.dbc_signals(arbitration_id, data, is_extended_id)
+            if got is not None:
+                name = got[0]
+                signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
+                           for k, v in got[1].items()}
+        except Exception:  # undecodable payload: record it raw
+            pass
+        return {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data),
+                "data": data.hex(), "name": name, "signals": signals}
 
 
 class McapRecorder:
@@ -55,7 +92,7 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._closed = False
         self.messages = 0
-        self._decoder = None
+        self._can = CanRecords()
         self._clock = clock
         self._chunk_t0 = clock()
 
@@ -80,13 +117,13 @@ class McapRecorder:
 
     def write(self, topic: str, message_type: str, msg: dict[str, Any], t_ns: int) -> None:
         mt = MESSAGES[message_type]
-        data = _json(msg)
+        data = to_json(msg)
         with self._lock:
             if self._closed:
                 return
             ch = self._channels.get(topic)
             if ch is None:  # the schema is built once per channel, not per message
-                ch = self._channel(topic, f"hil.{mt.name}.v{mt.version}", mt.json_schema())
+                ch = self._channel(topic, *message_schema(mt.name))
             self._w.add_message(ch, t_ns, data, t_ns)
             self.messages += 1
             self._maybe_close_chunk()
@@ -95,26 +132,12 @@ class McapRecorder:
                   is_extended_id: bool = False) -> None:
         """One CAN frame, decoded by the rig's DBC when it is one of its (standard-id)
         frames; other protocols' frames (DroneCAN, VESC: extended ids) are recorded raw."""
-        if self._decoder is None:
-            from drivers.codec import FrameDecoder
-
-            self._decoder = FrameDecoder()
-        name, signals = None, {}
-        try:
-            got = self._decoder.dbc_signals(arbitration_id, data, is_extended_id)
-            if got is not None:
-                name = got[0]
-                signals = {k: (float(v) if isinstance(v, (int, float)) else str(v))
-                           for k, v in got[1].items()}
-        except Exception:  # undecodable payload: record it raw
-            pass
-        rec = {"id": arbitration_id, "extended": bool(is_extended_id), "dlc": len(data),
-               "data": data.hex(), "name": name, "signals": signals}
+        rec = self._can(arbitration_id, data, is_extended_id)
         with self._lock:
             if self._closed:
                 return
-            ch = self._channel("/can", "hil.can_frame", _CAN_SCHEMA)
-            self._w.add_message(ch, t_ns, _json(rec), t_ns)
+            ch = self._channel(CAN_TOPIC, CAN_SCHEMA_NAME, CAN_SCHEMA)
+            self._w.add_message(ch, t_ns, to_json(rec), t_ns)
             self.messages += 1
             self._maybe_close_chunk()
 

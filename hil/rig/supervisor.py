@@ -91,9 +91,10 @@ END_TOKEN_SLACK_S = 0.5  # s before its last step a plant's token may go at a cl
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
-           start_timeout: float = 30.0) -> LaunchResult:
-    """Run the scenario on the four-process rig (``hil launch``): see :class:`Supervisor`."""
-    return Supervisor(scn, run_dir, progress, hang_timeout, start_timeout).run()
+           start_timeout: float = 30.0, view_port: int | None = None) -> LaunchResult:
+    """Run the scenario on the four-process rig (``hil launch``): see :class:`Supervisor`.
+    ``view_port``: also serve it to Foxglove on that port (``hil launch --view``)."""
+    return Supervisor(scn, run_dir, progress, hang_timeout, start_timeout, view_port).run()
 
 
 class Supervisor:
@@ -101,8 +102,11 @@ class Supervisor:
     the end of the run and the teardown, then the summary. One instance, one run."""
 
     def __init__(self, scn: Any, run_dir: Path, progress: bool = True,
-                 hang_timeout: float | None = None, start_timeout: float = 30.0) -> None:
+                 hang_timeout: float | None = None, start_timeout: float = 30.0,
+                 view_port: int | None = None) -> None:
         self.scn, self.rig, self.run_dir = scn, scn.rig, Path(run_dir)
+        self.view_port = view_port  # hil view beside the nodes (hil launch --view)
+        self.view: subprocess.Popen | None = None
         self.progress, self.hang_timeout, self.start_timeout = progress, hang_timeout, \
             start_timeout
         self.col = Collector(self.run_dir)
@@ -240,6 +244,7 @@ class Supervisor:
                 threading.Thread(target=injector.run, name="faults", daemon=True).start()
             try:
                 self._start_nodes(scen_file)
+                self._start_view(scen_file)
                 ready.start()
                 self._supervise(node.stop)
             finally:
@@ -252,6 +257,9 @@ class Supervisor:
                     self.fault_sent = sorted(injector.sent, key=lambda r: r["t"])
                 _stop_all({**self.procs, **{f"{n}-standby": p for n, p in
                                             self.standby.items()}}, self.stop_ramp + 1.0)
+                if self.view is not None:  # after the nodes: it shows their end
+                    _terminate([self.view])
+                    _reap([self.view], STOP_GRACE)
                 for name, p in self.procs.items():
                     if self.reports[name].returncode is None:
                         self.reports[name].returncode = p.returncode
@@ -329,6 +337,27 @@ class Supervisor:
             self._start_node(name, scen_file)
         for name in self._may_restart():
             self._start_standby(name)
+
+    def _start_view(self, scen_file: Path) -> None:
+        """``hil view`` on ``view_port`` beside the nodes (an observer: not supervised, ended
+        after them). It gets the run key (it tells the rig's messages from foreign ones, as the
+        recorder does) and, in the secure profile, ``$HIL_ZENOH_CREDENTIALS`` or else the
+        profile's tuner credentials."""
+        if self.view_port is None:
+            return
+        argv = [sys.executable, "-m", "hil.cli", "view", str(scen_file), "--port",
+                str(self.view_port), "--run-dir", str(self.run_dir)]
+        if self.rig.secure and not os.environ.get("HIL_ZENOH_CREDENTIALS"):
+            from hil.transport.secure import load_profile
+
+            tuner = Path(self.rig.secure) / f"{load_profile(self.rig.secure)['tuner']}.credentials"
+            argv += ["--credentials", str(tuner)]
+        log = open(self.run_dir / "view.log", "wb")
+        try:
+            self.view = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT,
+                                         env=self.env, start_new_session=True)
+        finally:
+            log.close()
 
     def _may_restart(self) -> list[str]:
         """The nodes this run may start again: [rig.restart] on-failure, or a restart fault."""
