@@ -168,14 +168,16 @@ class DaskCluster:
     package's own CLI (``dask scheduler``, ``dask worker --no-nanny``, one thread each), with
     their logs in ``tmp``; ended by PID (:meth:`stop`, :meth:`close`)."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, config: Mapping[str, str] | None = None) -> None:
+        """``config``: Dask settings of the scheduler, as DASK_* environment variables
+        (``{"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"}``)."""
         self.tmp = tmp
         self.port = reserve_ports(1)
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
         self._client: Any = None
         self._start("scheduler", ["scheduler", "--host", "127.0.0.1", "--port", str(self.port),
-                                  "--no-dashboard"])
+                                  "--no-dashboard"], {**os.environ, **(config or {})})
 
     def _start(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> None:
         # `python -m dask ...` from the log folder: -m puts the working directory first on

@@ -210,6 +210,28 @@ def test_the_scenarios_sweep_section_names_the_scheduler(dask_cluster, tmp_path)
     assert [_same(r) for r in _rows(out2)] == [_same(r) for r in _rows(out)]
 
 
+@pytest.mark.slow  # a cluster of its own, whose worker a run kills
+def test_a_run_that_kills_its_worker_is_an_error_row(tmp_path):
+    """With no failure allowed, the scheduler gives up on a task whose worker died
+    (KilledWorker): the row is an error row naming it, and the sweep goes on."""
+    c = DaskCluster(tmp_path, {"DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES": "0"})
+    try:
+        c.add_worker("doomed")
+        from hil.sim.sweep import RunTask, _error_row
+
+        tasks = [RunTask(0, 0, (), 1, ("run.seed=1",))]
+        rows = []
+        # the task is os._exit(3): the worker process ends under it
+        cluster.run_tasks(c.client, os._exit, tasks, args_of=lambda t: (3,), take=rows.append,
+                          error_row=_error_row)
+        assert len(rows) == 1 and rows[0]["status"] == "error"
+        assert rows[0]["reason"].startswith("KilledWorker"), rows[0]["reason"]
+        assert rows[0]["index"] == 0 and rows[0]["seed"] == 1
+        c.procs.pop("doomed").wait(timeout=30)
+    finally:
+        c.close()
+
+
 # --------------------------------------------------------------------------- no cluster
 
 

@@ -48,7 +48,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, Iterable, Mapping, NamedTuple, Sequence, overload
 
 import numpy as np
 
@@ -226,13 +226,13 @@ class SweepSpec:
     def _point_sets(self, idx: tuple[int, ...]) -> list[str]:
         return list(self.overrides) + [f"{a.key}={a.texts[i]}" for a, i in zip(self.grid, idx)]
 
-    def prepare(self) -> list[RunTask]:
+    def prepare(self) -> "RunList":
         """Validate every grid point (loading its scenario once) and list the runs:
         points x seeds, point-major. Raises :class:`ScenarioError` naming the bad point, or
         when rig.jitter/driver/devices keys are given but no point is on the driver path."""
         pin_jitter_seed = "rig.jitter.seed" not in (
             [_set_key(i) for i in self.overrides] + [a.key for a in self.grid])
-        tasks: list[RunTask] = []
+        plans: list[tuple[tuple[tuple[str, Any], ...], tuple[str, ...], bool]] = []
         any_driver = False
         combos = list(itertools.product(*(range(len(a.values)) for a in self.grid)))
         for p, idx in enumerate(combos):
@@ -246,18 +246,47 @@ class SweepSpec:
                 raise ScenarioError(f"grid point {where}: {e}") from None
             driver = scn.command_path == "driver"
             any_driver = any_driver or driver
-            for seed in self.seeds:
-                extra = [f"run.seed={seed}"]
-                if driver and pin_jitter_seed:
-                    extra.append(f"rig.jitter.seed={seed}")
-                tasks.append(RunTask(len(tasks), p, params, seed, tuple(sets + extra)))
+            plans.append((params, tuple(sets), driver and pin_jitter_seed))
         idle = [k for k in [_set_key(i) for i in self.overrides] + [a.key for a in self.grid]
                 if k.startswith(_DRIVER_KEYS)]
         if idle and not any_driver:
             raise ScenarioError(
                 f"{idle[0]} has no effect on run.command_path=direct: add --set "
                 "run.command_path=driver to run the commands through the CAN driver core")
-        return tasks
+        return RunList(tuple(plans), self.seeds)
+
+
+class RunList(Sequence[RunTask]):
+    """The runs of a sweep, points x seeds (point-major), each made when asked for: memory
+    by grid point, not by run (a sweep of 100,000 runs holds a few points' settings)."""
+
+    def __init__(self, plans: tuple[tuple[tuple[tuple[str, Any], ...], tuple[str, ...], bool],
+                                    ...], seeds: tuple[int, ...]) -> None:
+        self._plans = plans  # per point: (params, --set items, seed the jitter too)
+        self._seeds = seeds
+
+    def __len__(self) -> int:
+        return len(self._plans) * len(self._seeds)
+
+    @overload
+    def __getitem__(self, i: int) -> RunTask: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[RunTask]: ...
+
+    def __getitem__(self, i: int | slice) -> RunTask | list[RunTask]:
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(f"run {i} of a sweep of {n}")
+        p, k = divmod(i, len(self._seeds))
+        params, sets, jitter = self._plans[p]
+        seed = self._seeds[k]
+        extra = (f"run.seed={seed}",) + ((f"rig.jitter.seed={seed}",) if jitter else ())
+        return RunTask(i, p, params, seed, sets + extra)
 
 
 # --------------------------------------------------------------------------- one run
@@ -591,17 +620,17 @@ def execute(spec: SweepSpec, run_dir: str | Path, progress: bool = True,
             client.close()
 
 
-def _run(spec: SweepSpec, run_dir: Path, tasks: list[RunTask], store: RowStore, client: Any,
+def _run(spec: SweepSpec, run_dir: Path, tasks: "RunList", store: RowStore, client: Any,
          base_info: dict[str, Any], t_start: float, progress: bool, stream: Any, plots: bool,
          on_row: Callable[[dict[str, Any]], None] | None) -> SweepResult:
     from hil.sim import cluster
 
-    todo = [t for t in tasks if not store.has(t.index)]
+    todo = (t for t in tasks if not store.has(t.index))
     workers = base_info["jobs"]
     shipped = _shipped(spec.scenario) if client is not None else spec.scenario
     spent = {"duration_s": 0.0, "wall_s": 0.0, "cpu_s": 0.0}  # of this session's rows
-    if client is None and todo:
-        _warm_up(todo, spec.scenario)
+    if client is None and store.count < len(tasks):
+        _warm_up(tasks, spec.scenario)
     bar = Progress(len(tasks), stream, start=store.count) if progress else None
     old_term = signal.getsignal(signal.SIGTERM)
 
@@ -635,11 +664,11 @@ def _run(spec: SweepSpec, run_dir: Path, tasks: list[RunTask], store: RowStore, 
         elif workers <= 1:
             for task in todo:
                 take(run_task(spec.scenario, task))
-        elif todo:
+        elif store.count < len(tasks):
             from functools import partial
 
             pool = _pool_context().Pool(workers, initializer=_ignore_sigint)
-            for row in pool.imap_unordered(partial(run_task, spec.scenario), todo):
+            for row in pool.imap_unordered(partial(run_task, spec.scenario), todo, chunksize=1):
                 take(row)
             pool.close()
             pool.join()
