@@ -303,18 +303,25 @@ def test_layout_names_only_channels_the_bridge_advertises():
 # ----------------------------------------------------------------------------- the reference client
 
 
+def _skip(why: str) -> None:
+    """A skip that says why — a failure in CI (.ci/run sets HIL_REQUIRE_NODE=1)."""
+    if os.environ.get("HIL_REQUIRE_NODE") == "1":
+        pytest.fail(why)
+    pytest.skip(why)
+
+
 def _node_client() -> Path:
     """tests/js with @foxglove/ws-protocol installed from its lock file (npm ci), or a skip
     that says why."""
     node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
-        pytest.skip("node and npm are needed for the reference client @foxglove/ws-protocol "
-                    "(Debian: apt-get install nodejs npm)")
+        _skip("node and npm are needed for the reference client @foxglove/ws-protocol "
+              "(Debian: apt-get install nodejs npm)")
     if not (JS / "node_modules" / "@foxglove" / "ws-protocol" / "package.json").exists():
         r = subprocess.run([npm, "ci", "--no-audit", "--no-fund"], cwd=JS, capture_output=True,
                            text=True, timeout=600)
         if r.returncode != 0:
-            pytest.skip(f"npm ci in tests/js failed (no registry reachable?): {r.stderr[-400:]}")
+            _skip(f"npm ci in tests/js failed (no registry reachable?): {r.stderr[-400:]}")
     return JS / "client.js"
 
 
