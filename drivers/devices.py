@@ -354,9 +354,10 @@ class DeviceBank:
         # (release, seq, dev, frames)
         self._late: list[tuple[float, int, str, list[WireFrame]]] = []
         self._late_seq = 0
+        self._replies: list[WireFrame] = []  # service answers, sent with the next poll
         self._t: float | None = None
         names = ["rx.heartbeat", "rx.ignored", "rx.esc.clamped_direction",
-                 "rx.esc.clamped_speed"]
+                 "rx.esc.clamped_speed", "rx.service_answered", "rx.service_silenced"]
         if self._fallback is None:
             names.append("rx.foreign")
         for d in DEVICES:
@@ -543,6 +544,8 @@ class DeviceBank:
         before the first call, ``inf`` if no device replies."""
         if self._t is None:
             return -math.inf
+        if self._replies:
+            return self._t
         d = math.inf
         for dev in self._devices:
             if dev.fault.mode not in _SILENT_MODES and dev.next_status < d:
@@ -577,6 +580,13 @@ class DeviceBank:
             return None
         rx = codec.decode(t, arbitration_id, data, ext)
         if rx is None:
+            return None
+        if rx.replies:  # a service request (GetNodeInfo): answered unless its devices are mute
+            if all(self._devices[i].fault.mode in _SILENT_MODES for i in rx.reply_for):
+                c["rx.service_silenced"] += 1
+            else:
+                c["rx.service_answered"] += 1
+                self._replies.extend(rx.replies)
             return None
         if not rx.commands:
             if not rx.partial:
@@ -623,7 +633,8 @@ class DeviceBank:
         self.advance(t)
         t = self._t  # type: ignore[assignment]
         c = self._c
-        out: list[WireFrame] = []
+        out: list[WireFrame] = self._replies
+        self._replies = []
         silent = frozenset(d.idx for d in self._devices if d.fault.mode in _SILENT_MODES)
         faults = None
         for codec in self._codecs:

@@ -66,7 +66,7 @@ from drivers.protocol import (
 )
 
 __all__ = ["DroneCanConfig", "DroneCanDriverCodec", "DroneCanDeviceCodec", "DTID",
-           "PRIORITY", "KELVIN"]
+           "SERVICE_DTID", "PRIORITY", "KELVIN", "NodeInfoClient", "describe_id"]
 
 KELVIN = 273.15
 # Data type ids (the DSDL defaults) and the priorities the rig sends them with (0 = highest).
@@ -78,7 +78,12 @@ DTID = {
     "ArrayCommand": uavcan.equipment.actuator.ArrayCommand.default_dtid,  # 1010
     "ActuatorStatus": uavcan.equipment.actuator.Status.default_dtid,  # 1011
 }
-PRIORITY = {"command": 8, "status": 16, "node_status": 24}
+# services (8-bit type ids)
+SERVICE_DTID = {"GetNodeInfo": uavcan.protocol.GetNodeInfo.default_dtid}  # 1
+_TYPE_NAMES = {v: k for k, v in DTID.items()}
+_SERVICE_NAMES = {v: k for k, v in SERVICE_DTID.items()}
+PRIORITY = {"command": 8, "status": 16, "node_status": 24, "service": 30}
+NODE_NAMES = {"esc": "hil.emulated.esc", "servo": "hil.emulated.servos"}
 _NS = uavcan.protocol.NodeStatus()
 _POSITION = uavcan.equipment.actuator.Command().COMMAND_TYPE_POSITION
 _RAW_MAX = 8191
@@ -241,7 +246,92 @@ class _Reassembly:
 
 _RX_COUNTERS = ("accepted", "bad_length", "orphan_frame", "bad_transfer", "bad_payload",
                 "repeated_transfer", "incomplete", "foreign_node", "foreign_index", "ignored",
-                "service")
+                "service", "node_info")
+
+
+def describe_id(arbitration_id: int) -> str:
+    """A 29-bit DroneCAN id in words: ``DroneCAN EscStatus from node 20``,
+    ``DroneCAN GetNodeInfo request 10 -> 20``."""
+    service, dtid, src = split_id(arbitration_id)
+    if service:
+        what = _SERVICE_NAMES.get(dtid, f"service {dtid}")
+        kind = "request" if arbitration_id & 0x8000 else "response"
+        return f"DroneCAN {what} {kind} {src} -> {(arbitration_id >> 8) & 0x7F}"
+    if src == 0:
+        return "DroneCAN anonymous frame"
+    return f"DroneCAN {_TYPE_NAMES.get(dtid, f'type {dtid}')} from node {src}"
+
+
+def _service_frames(payload: Any, source: int, dest: int, transfer_id: int,
+                    request: bool) -> list[WireFrame]:
+    tr = Transfer(payload=payload, source_node_id=source, dest_node_id=dest,
+                  transfer_id=transfer_id & 0x1F, transfer_priority=PRIORITY["service"],
+                  request_not_response=request, service_not_message=True)
+    return [WireFrame(f.message_id, bytes(f.bytes), True) for f in tr.to_frames()]
+
+
+def _version(s: str) -> tuple[int, int]:
+    parts = (s.split(".") + ["0", "0"])[:2]
+    try:
+        return int(parts[0]) & 0xFF, int(parts[1]) & 0xFF
+    except ValueError:
+        return 0, 0
+
+
+def _software_version() -> tuple[int, int]:
+    from importlib import metadata
+
+    try:
+        return _version(metadata.version("auv-hil"))
+    except metadata.PackageNotFoundError:
+        return 0, 0
+
+
+class NodeInfoClient:
+    """``uavcan.protocol.GetNodeInfo`` of the ESC and servo nodes, asked as the driver node
+    (``hil can check --probe``): :meth:`requests` once, :meth:`feed` every received frame,
+    :meth:`result` per device (0 ESC, 1..4 the servo node) once answered or timed out."""
+
+    def __init__(self, config: DroneCanConfig, timeout: float = 0.5) -> None:
+        self.cfg = config
+        self.timeout = timeout
+        self.counters = dict.fromkeys(_RX_COUNTERS, 0)
+        self._rx = _Reassembly(self.counters)
+        self._nodes = (config.esc_node_id, config.servo_node_id)
+        self._results: dict[int, dict[str, Any]] = {}
+        self._deadline: float | None = None
+
+    def requests(self, now: float) -> list[WireFrame]:
+        self._deadline = now + self.timeout
+        req = uavcan.protocol.GetNodeInfo.Request()
+        return [wf for node in self._nodes
+                for wf in _service_frames(req, self.cfg.driver_node_id, node, 0, True)]
+
+    def feed(self, t: float, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
+        if not is_extended_id:
+            return
+        service, dtid, src = split_id(int(arbitration_id))
+        if not service or arbitration_id & 0x8000 or dtid != SERVICE_DTID["GetNodeInfo"] \
+                or (arbitration_id >> 8) & 0x7F != self.cfg.driver_node_id \
+                or src not in self._nodes:
+            return
+        got = self._rx.feed(t, arbitration_id, bytes(data))
+        if got is None or got == "partial":
+            return
+        p = got.payload  # type: ignore[union-attr]
+        name = p.name.decode() if hasattr(p.name, "decode") else bytes(p.name).decode()
+        self._results[src] = {
+            "node_id": src, "name": name,
+            "software_version": f"{p.software_version.major}.{p.software_version.minor}",
+            "hardware_version": f"{p.hardware_version.major}.{p.hardware_version.minor}",
+            "uptime_s": int(p.status.uptime_sec), "health": int(p.status.health)}
+
+    def pending(self, now: float) -> bool:
+        return (self._deadline is not None and now < self._deadline
+                and len(self._results) < len(set(self._nodes)))
+
+    def result(self, device: int) -> dict[str, Any] | None:
+        return self._results.get(self._nodes[0] if device == 0 else self._nodes[1])
 
 
 class DroneCanDriverCodec(DriverCodec):
@@ -442,6 +532,10 @@ class DroneCanDeviceCodec(DeviceCodec):
             c["foreign_node"] += 1
             return DeviceRx()
         if service:
+            dest = (int(arbitration_id) >> 8) & 0x7F
+            if int(arbitration_id) & 0x8000 and dtid == SERVICE_DTID["GetNodeInfo"] and \
+                    dest in (cfg.esc_node_id, cfg.servo_node_id) and data and len(data) <= 8:
+                return self._node_info(t, int(arbitration_id), data, dest, src)
             c["service"] += 1
             return DeviceRx()
         if not data or len(data) > 8:
@@ -485,6 +579,33 @@ class DroneCanDeviceCodec(DeviceCodec):
             return DeviceRx(tuple(cmds))
         c["ignored"] += 1
         return DeviceRx()
+
+    def _node_info(self, t: float, arbitration_id: int, data: bytes, node: int,
+                   asker: int) -> DeviceRx | None:
+        """A GetNodeInfo request to one of our nodes: its response, on behalf of the devices
+        that node serves (a silent device's node does not answer)."""
+        got = self._rx.feed(t, arbitration_id, data)
+        if got is None or got == "partial":
+            return None if got is None else DeviceRx(partial=True)
+        cfg = self.cfg
+        devs = tuple(sorted(d for d in self.devices if (d == 0) == (node == cfg.esc_node_id)))
+        if not devs:
+            self.counters["foreign_index"] += 1
+            return DeviceRx()
+        if self._boot is None:
+            self._boot = t
+        resp = uavcan.protocol.GetNodeInfo.Response()
+        resp.name = NODE_NAMES["esc" if node == cfg.esc_node_id else "servo"]
+        resp.software_version.major, resp.software_version.minor = _software_version()
+        resp.hardware_version.major, resp.hardware_version.minor = 1, 0
+        resp.status.uptime_sec = int(max(0.0, t - self._boot))
+        resp.status.health = _NS.HEALTH_OK
+        resp.status.mode = _NS.MODE_OPERATIONAL
+        self.counters["node_info"] += 1
+        return DeviceRx(replies=tuple(_service_frames(resp, node, asker,
+                                                      got.transfer_id,  # type: ignore[union-attr]
+                                                      False)),
+                        reply_for=devs)
 
     def _next_tid(self, node: int, what: str, corrupt: str | None) -> int:
         """The transfer id to send; a ``counter`` corruption repeats the last good one."""

@@ -131,11 +131,16 @@ class RxEvent(NamedTuple):
 class DeviceRx(NamedTuple):
     """What one received frame meant to the devices: ``commands`` = ((device, setpoint,
     enable), ...) with the setpoint in rev/min (ESC) or rad (fin); ``heartbeat``: the frame
-    was the driver's heartbeat; ``partial``: it was inside an unfinished transfer."""
+    was the driver's heartbeat; ``partial``: it was inside an unfinished transfer;
+    ``replies``: frames to send back at once (a service request answered, e.g. DroneCAN's
+    GetNodeInfo), on behalf of the devices ``reply_for`` (not sent when all of them are
+    silent)."""
 
     commands: tuple[tuple[int, float, bool], ...] = ()
     heartbeat: bool = False
     partial: bool = False  # a frame inside a multi-frame transfer (nothing yet)
+    replies: tuple["WireFrame", ...] = ()
+    reply_for: tuple[int, ...] = ()
 
 
 _NO_RX = DeviceRx()

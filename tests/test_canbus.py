@@ -347,7 +347,7 @@ def test_bad_bitrate(bitrate):
 def test_config_keys_values_and_defaults():
     with pytest.raises(BusConfigError, match="'chanel'"):
         BusConfig.from_dict({"interface": "virtual", "chanel": "x"})
-    for bad in ({"interface": "pcan"}, {"port": 0}, {"port": "70000"}, {"port": True},
+    for bad in ({"interface": "pcann"}, {"port": 0}, {"port": "70000"}, {"port": True},
                 {"pace": "maybe"}, {"pace": 1}, {"interface": "socketcan", "channel": "a b"}):
         with pytest.raises(BusConfigError):
             BusConfig.from_dict(bad)

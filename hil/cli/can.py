@@ -296,11 +296,130 @@ def _cmd_decode(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    """Bring-up: the bus as configured, what it carries, and with --probe the devices."""
+    import json
+
+    from hil.rig.bringup import driver_ids, listen, probe
+    from hil.scenario.actuation import protocol_profile
+    from hil.scenario.loader import load_scenario, parse_overrides
+    from hil.transport.can.bus import open_bus
+
+    scn = load_scenario(args.scenario, parse_overrides(args.set or []))
+    try:
+        over = dict(parse_assignments(args.bus or [], "--bus"))
+    except OptionError as e:
+        raise BusConfigError(str(e)) from None
+    cfg = BusConfig.from_dict({**dict(scn.rig.can), **_nest_options(over), "pace": False})
+    profile = protocol_profile(scn)
+    out: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel,
+                           "bitrate": cfg.bitrate, "options": dict(cfg.options),
+                           "protocol": {"esc": profile.config.esc, "fins": profile.config.fins}}
+    say = (lambda *a: None) if args.json else print
+    say(f"bus: {cfg.interface} {cfg.channel if cfg.channel is not None else '(python-can config)'}"
+        f" at {cfg.bitrate} bit/s" + (f", options {dict(cfg.options)}" if cfg.options else ""))
+    say(f"protocol: ESC {profile.config.esc}, fins {profile.config.fins}")
+    with open_bus(cfg) as bus:
+        heard = listen(bus, args.listen, profile)
+        out["heard"] = [{"id": h.ident, "extended": h.extended, "frames": h.frames,
+                         "rate_hz": round(h.rate(args.listen), 1), "name": h.name}
+                        for _, h in sorted(heard.items())]
+        say(f"heard in {args.listen:g} s: {len(heard)} id{'s' * (len(heard) != 1)}")
+        for h in out["heard"]:
+            say(f"  {h['id']:>8}  {h['rate_hz']:7.1f} Hz  {h['frames']:6d}  {h['name']}")
+        missing: list[str] = []
+        if args.probe:
+            driver = [k for k in driver_ids(profile) if k in heard]
+            if driver:
+                ident = f"{driver[0][0]:08X}" if driver[0][1] else f"{driver[0][0]:03X}"
+                raise CanCliError(f"--probe refused: a driver is on the bus (its heartbeat "
+                                  f"{ident} was heard); stop it first")
+            alive = _rig_driver_alive(scn.rig, args)
+            if alive:
+                raise CanCliError(f"--probe refused: the rig's driver is running ({alive}); "
+                                  "stop the rig first")
+            answers = probe(bus, profile, args.probe_time)
+            out["devices"] = []
+            say(f"probe ({args.probe_time:g} s of neutral commands):")
+            for a in answers:
+                rt = a.round_trip()
+                d = {"device": a.name, "protocol": a.protocol, "answered": a.answered,
+                     "statuses": a.statuses,
+                     "round_trip_ms": None if rt is None else {"median": rt[0] * 1e3,
+                                                               "max": rt[1] * 1e3},
+                     "faults": list(a.faults), "node_info": a.node_info}
+                out["devices"].append(d)
+                if not a.answered:
+                    missing.append(a.name)
+                    say(f"  {a.name:<5} {a.protocol:<9} NO ANSWER")
+                    continue
+                info = ""
+                if a.node_info:
+                    n = a.node_info
+                    info = (f"  node {n['node_id']} {n['name']} sw {n['software_version']} "
+                            f"hw {n['hardware_version']}")
+                rtt = "-" if rt is None else f"{rt[0] * 1e3:.1f} ms (max {rt[1] * 1e3:.1f})"
+                say(f"  {a.name:<5} {a.protocol:<9} answered, {a.statuses} statuses, "
+                    f"command -> status {rtt}, flags {','.join(a.faults) or 'none'}{info}")
+        out["stats"] = bus.stats()
+    out["missing"] = missing
+    if args.json:
+        from hil.transport.messages import json_safe
+
+        print(json.dumps(json_safe(out), indent=2))
+    if missing:
+        print(f"error: no answer from {', '.join(missing)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _nest_options(over: dict[str, Any]) -> dict[str, Any]:
+    """``options.KEY=VALUE`` of ``--bus`` into the ``options`` table."""
+    out: dict[str, Any] = {}
+    for k, v in over.items():
+        if k.startswith("options."):
+            out.setdefault("options", {})[k.split(".", 1)[1]] = v
+        else:
+            out[k] = v
+    return out
+
+
+def _rig_driver_alive(rig: Any, args: argparse.Namespace) -> str:
+    """"" or a description of the rig's driver node seen alive over Zenoh."""
+    from hil.cli.common import with_credentials
+    from hil.rig.monitor import collect
+
+    snap = collect(with_credentials(rig, args), 0.5)
+    return "alive over Zenoh on " + snap["endpoints"] if "driver" in snap["nodes_alive"] else ""
+
+
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``can`` and its subcommands on an ``add_subparsers()`` object."""
-    p = subparsers.add_parser("can", help="CAN bus tools: dump, send, replay, decode",
+    p = subparsers.add_parser("can", help="CAN bus tools: check, dump, send, replay, decode",
                               description="CAN bus tools (DBC: drivers/auv.dbc)")
-    sub = p.add_subparsers(dest="can_cmd", required=True, metavar="{dump,send,replay,decode}")
+    sub = p.add_subparsers(dest="can_cmd", required=True,
+                           metavar="{check,dump,send,replay,decode}")
+
+    q = sub.add_parser("check", help="bring-up: the configured bus, what it carries, and "
+                                     "with --probe whether every device answers")
+    q.add_argument("scenario", nargs="?", default="figure8",
+                   help="scenario whose [rig.can] and protocol to check (default figure8)")
+    q.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override a scenario value (repeatable)")
+    q.add_argument("--bus", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a [rig.can] key (options.KEY=VALUE for its options)")
+    q.add_argument("--listen", type=_positive(float, "--listen"), default=1.0,
+                   help="seconds to listen before anything else (default 1)")
+    q.add_argument("--probe", action="store_true",
+                   help="send neutral commands (thrust 0, fins 0) and report each device's "
+                        "answer; refused while a driver runs. Exit 1 if a device is missing")
+    q.add_argument("--probe-time", type=_positive(float, "--probe-time"), default=1.0,
+                   help="seconds of neutral commands (default 1)")
+    q.add_argument("--json", action="store_true", help="print the findings as JSON")
+    from hil.cli.common import _add_credentials_argument
+
+    _add_credentials_argument(q)
+    q.set_defaults(func=_cmd_check)
 
     q = sub.add_parser("dump", help="print live frames, decoded with the DBC")
     add_bus_arguments(q)

@@ -49,6 +49,7 @@ from drivers.bustiming import LOAD_WINDOW, BusPacer, LoadMeter, frame_bits
 from hil.runtime import sleep_until
 from hil.transport.can.capture import CaptureWriter
 from hil.transport.can.config import (
+    WALL_STAMPED,
     BusClosedError,
     BusConfig,
     BusUnavailable,
@@ -319,7 +320,7 @@ class CanBus:
         self._closed = False
         self._n = dict.fromkeys(("frames_sent", "frames_received", "bits_sent",
                                  "bits_received", "send_errors", "recv_errors",
-                                 "capture_errors"), 0)
+                                 "link_errors", "capture_errors"), 0)
         with _OPEN_LOCK:
             _OPEN[id(self)] = self
 
@@ -366,17 +367,25 @@ class CanBus:
         if self._closed:
             raise BusClosedError(f"recv on a closed bus ({self._cfg.interface} "
                                  f"{self._cfg.channel})")
+        t_call = time.monotonic()
         try:
             got = self._backend.recv(timeout)
         except Exception as e:
             if self._closed:  # closed by another thread while waiting
                 return None
-            if _errno(e) not in LINK_ERRNOS:
-                raise
-            # the interface went down (ip link set ... down, an adapter's bus-off restart):
-            # the socket reports it once; counted, and the bus is quiet until it comes back
+            # the interface went down (ENETDOWN: ip link set ... down, an adapter's bus-off
+            # restart; the socket reports it once), an adapter's driver or serial port failed
+            # (python-can's CanOperationError): counted, never raised into the node's loop,
+            # which reads on; a receive that keeps failing waits out its timeout rather than
+            # spin (the bus is quiet until it comes back)
             with self._lock:
                 self._n["recv_errors"] += 1
+                if _errno(e) in LINK_ERRNOS:
+                    self._n["link_errors"] += 1
+            if timeout is not None:
+                left = timeout - (time.monotonic() - t_call)
+                if left > 0:
+                    self._sleep(min(left, 0.05))
             return None
         if got is None:
             return None
@@ -470,7 +479,26 @@ def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
     return _PythonCanBackend(bus, wall_stamps=True)  # the kernel's receive timestamps
 
 
-# interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory
+def _open_python_can(cfg: BusConfig, can: Any) -> Backend:
+    """Any other interface of python-can's registry, by its name: python-can opens it with
+    the channel, bitrate and receive_own_messages of [rig.can] and [rig.can.options] as
+    keyword arguments (a missing driver or adapter is BusUnavailable, with python-can's
+    reason)."""
+    kw: dict[str, Any] = {"interface": cfg.interface, "bitrate": cfg.bitrate,
+                          "receive_own_messages": cfg.receive_own_messages, **cfg.options}
+    if cfg.channel is not None:
+        kw["channel"] = cfg.channel
+    try:
+        bus = can.Bus(**kw)
+    except Exception as e:  # CanInitializationError, ImportError of a vendor library, ...
+        where = f" {cfg.channel}" if cfg.channel is not None else ""
+        raise BusUnavailable(f"cannot open {cfg.interface}{where}: {type(e).__name__}: "
+                             f"{e}") from e
+    return _PythonCanBackend(bus, wall_stamps=cfg.interface in WALL_STAMPED)
+
+
+# interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory; every
+# other name of python-can's registry goes to _open_python_can
 BACKENDS: dict[str, Callable[[BusConfig, Any], Backend]] = {
     "udp_multicast": _open_udp_multicast,
     "virtual": _open_virtual,
@@ -494,6 +522,6 @@ def open_bus(
         import can
     except ImportError as e:  # pragma: no cover - a dependency of the project
         raise BusUnavailable(f"python-can is not installed: {e}") from e
-    backend = BACKENDS[cfg.interface](cfg, can)
+    backend = BACKENDS.get(cfg.interface, _open_python_can)(cfg, can)
     return CanBus(cfg, backend, clock=clock, sleep=sleep, capture=capture,
                   load_window=load_window)

@@ -8,11 +8,34 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from hashlib import blake2b
 from typing import Any, Mapping, NamedTuple
 
+# the interfaces the rig sets up itself (interface-local multicast group and hop limit 0 on
+# udp_multicast, receive buffer and availability check on socketcan); every other name of
+# python-can's interface registry (pcan, kvaser, slcan, gs_usb, socketcand, vector, ...) is
+# opened by python-can itself, with [rig.can.options] as its keyword arguments
 INTERFACES = ("virtual", "udp_multicast", "socketcan")
+# what the rig passes to python-can itself: not options
+RIG_KEYS = ("interface", "channel", "bitrate", "receive_own_messages", "fd")
+# interfaces whose frames python-can stamps with the host's clock at arrival (time.time()):
+# a received frame's age can be told from its stamp; a hardware clock (pcan, kvaser, ...)
+# has its own epoch, so there the age is unknown (0)
+WALL_STAMPED = ("virtual", "socketcan", "slcan")
+
+
+def registered_interfaces() -> frozenset[str]:
+    """python-can's interface names (its own and the plug-ins installed here)."""
+    import can
+
+    return frozenset(can.interfaces.VALID_INTERFACES)
+
+
+def paces_itself(interface: str) -> bool:
+    """A real controller arbitrates and paces its frames on the wire: the rig's software
+    pacing is for the buses that have no wire (virtual, udp_multicast, vcan on socketcan)."""
+    return interface not in INTERFACES
 
 
 DEFAULT_CHANNEL = "ff01::7079:6863:616e"  # the rig's interface-local group ("pych" "an")
@@ -82,34 +105,63 @@ def _check_ifname(channel: str) -> str:
 class BusConfig:
     """Where and how to open a bus; validated at construction.
 
-    ``channel`` defaults per interface (virtual ``hil``, udp_multicast the rig's group
-    ``ff01::7079:6863:616e``, socketcan ``vcan0``). ``bitrate`` in bit/s (10 k..1 M, classic
-    CAN); ``pace`` shapes sending to that bitrate; ``port`` is used by udp_multicast only.
+    ``interface``: one of :data:`INTERFACES` (set up by the rig) or any other name of
+    python-can's registry (:func:`registered_interfaces`: ``pcan``, ``kvaser``, ``slcan``,
+    ``gs_usb``, ``socketcand``, ...), opened by python-can with ``options`` as keyword
+    arguments. ``channel`` defaults per built-in interface (virtual ``hil``, udp_multicast the
+    rig's group ``ff01::7079:6863:616e``, socketcan ``vcan0``); for the others it is what
+    python-can's interface takes (``PCAN_USBBUS1``, ``/dev/ttyACM0``, ``0``), or None to let
+    python-can's own configuration say. ``bitrate`` in bit/s (10 k..1 M, classic CAN; passed
+    to python-can, which sets it on adapters that take one); ``pace`` shapes sending to that
+    bitrate; ``port`` is used by udp_multicast only.
     """
 
     interface: str = "udp_multicast"
-    channel: str | None = None
+    channel: str | int | None = None
     port: int = DEFAULT_PORT
     bitrate: int = DEFAULT_BITRATE
     pace: bool = True
     receive_own_messages: bool = False
+    options: Mapping[str, Any] = field(default_factory=dict, hash=False)
 
     def __post_init__(self) -> None:
-        if self.interface not in INTERFACES:
-            raise BusConfigError(f"interface must be one of {', '.join(INTERFACES)}, got "
-                                 f"{self.interface!r}")
+        if not isinstance(self.interface, str) or not self.interface:
+            raise BusConfigError(f"interface must be a name, got {self.interface!r}")
+        builtin = self.interface in INTERFACES
+        if not builtin and self.interface not in registered_interfaces():
+            raise BusConfigError(
+                f"interface must be one of the rig's {', '.join(INTERFACES)} or one of "
+                f"python-can's {', '.join(sorted(registered_interfaces() - set(INTERFACES)))}"
+                f", got {self.interface!r}")
         ch = self.channel
-        if ch is None:
-            ch = _DEFAULT_CHANNELS[self.interface]
-        if not isinstance(ch, str):
-            raise BusConfigError(f"channel must be a string, got {ch!r}")
-        if self.interface == "udp_multicast":
-            ch = _check_udp_group(ch)
-        elif self.interface == "socketcan":
-            ch = _check_ifname(ch)
-        elif not ch:
-            raise BusConfigError("virtual channel must be a non-empty name")
+        if builtin:
+            if ch is None:
+                ch = _DEFAULT_CHANNELS[self.interface]
+            if not isinstance(ch, str):
+                raise BusConfigError(f"channel must be a string, got {ch!r}")
+            if self.interface == "udp_multicast":
+                ch = _check_udp_group(ch)
+            elif self.interface == "socketcan":
+                ch = _check_ifname(ch)
+            elif not ch:
+                raise BusConfigError("virtual channel must be a non-empty name")
+        elif ch is not None and (isinstance(ch, bool) or not isinstance(ch, (str, int))
+                                 or ch == ""):
+            raise BusConfigError(f"{self.interface} channel must be a name or a number "
+                                 f"(e.g. PCAN_USBBUS1, /dev/ttyACM0, 0), got {ch!r}")
         object.__setattr__(self, "channel", ch)
+        opts = self.options
+        if not isinstance(opts, Mapping) or not all(isinstance(k, str) for k in opts):
+            raise BusConfigError(f"options must be a table of keyword arguments for "
+                                 f"python-can, got {opts!r}")
+        taken = sorted(set(opts) & set(RIG_KEYS))
+        if taken:
+            raise BusConfigError(f"options may not set {', '.join(taken)}: the rig passes "
+                                 f"{', '.join(RIG_KEYS)} itself (set them in [rig.can])")
+        if opts and self.interface == "udp_multicast":
+            raise BusConfigError("udp_multicast takes no options: the rig sets up its sockets "
+                                 "itself (interface-local group, hop limit 0)")
+        object.__setattr__(self, "options", dict(opts))
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not (
             1 <= self.port <= 65535
         ):
@@ -139,6 +191,9 @@ class BusConfig:
         for key, value in d.items():
             if key not in known:
                 raise BusConfigError(f"unknown bus option {key!r} (known: {', '.join(known)})")
+            if key == "options" and isinstance(value, str):
+                raise BusConfigError("options is a table: set it in [rig.can.options] of a "
+                                     "scenario (or --set rig.can.options.KEY=VALUE)")
             if isinstance(value, str):
                 if key == "port":
                     value = _parse_int(key, value)
