@@ -10,8 +10,8 @@
    wall and CPU times).
 2. The client's memory over a 4,096-run sweep through the cluster: this process's RSS every
    128 rows, its peak (VmHWM) at the end. Flat = the RSS at the last row within a few MiB of
-   the RSS after the first 512 rows (the anchor: imports, the Dask client and the task list
-   are in by then).
+   the RSS after the first 1,024 rows (the anchor: imports, the Dask client's buffers and
+   the allocator's arenas have settled by then; before it the RSS climbs by a few MiB).
 
 Run it alone on a quiet machine (the load average is printed before and after).
 """
@@ -116,7 +116,9 @@ def main() -> None:
 
     best_pool, best_dask = min(pool_walls), min(dask_walls)
     ratio = best_dask / best_pool
-    anchor = next((r for n, r in samples if n >= 512), samples[0][1])
+    anchor_n = 1024 if args.memory_runs > 2048 else 128
+    anchor = next((r for n, r in samples if n >= anchor_n), samples[0][1])
+    trace = ", ".join(f"{n}: {r:.1f}" for n, r in samples if n % 512 == 0 or n == samples[-1][0])
     last = samples[-1][1]
     during = max(r for _, r in samples)
     lap = pool_info["timing"]["simulated_s"] / pool_info["runs_done"]
@@ -135,8 +137,9 @@ client share them with the workers. Load average (1/5/15 min) {'; '.join(loads)}
 | cluster / pool, best against best | **{ratio:.3f}x** | <= 1.15x ({'met' if ratio <= 1.15 else 'not met'}) |
 | rows equal (all columns but wall and CPU time, `==`) | {same}/{len(pool_rows)} | all |
 | {args.memory_runs}-run sweep on the cluster (plots included) | {mem_wall:.1f} s, {mem_info['ok']} ok, {mem_info['error']} error | |
-| client RSS: at the start / after 512 rows (anchor) / at most while rows came in / at the last row / after the files | {rss_start:.1f} / {anchor:.1f} / {during:.1f} / {last:.1f} / {rss_end:.1f} MiB | flat |
-| client RSS growth from the anchor to the last row | **{last - anchor:+.1f} MiB** ({(last - anchor) / anchor * 100:+.2f} %) over {args.memory_runs - 512} rows | |
+| client RSS: at the start / after {anchor_n} rows (anchor) / at most while rows came in / at the last row / after the files | {rss_start:.1f} / {anchor:.1f} / {during:.1f} / {last:.1f} / {rss_end:.1f} MiB | flat |
+| client RSS growth from the anchor to the last row | **{last - anchor:+.1f} MiB** ({(last - anchor) / anchor * 100:+.2f} %) over {args.memory_runs - anchor_n} rows | |
+| client RSS by rows done (MiB) | {trace} | |
 | client peak RSS (VmHWM, the whole script) | {hwm:.1f} MiB | report |
 """
     print(body)

@@ -299,3 +299,144 @@ def test_check_probe_is_refused_while_a_driver_is_on_the_bus(tmp_path, procs, ca
         th.join(timeout=5)
     err = capsys.readouterr().err
     assert "--probe refused: a driver is on the bus (its heartbeat 300 was heard)" in err
+
+
+# --------------------------------------------------------------------------- bus faults
+
+
+class _Link:
+    """A back-end whose link can be taken down (sends raise ENETDOWN) or whose queue fills
+    (ENOBUFS); ``opened`` counts the back-ends made for the bus (its reopens)."""
+
+    def __init__(self):
+        self.down = False
+        self.full = False
+        self.opened = 0
+        self.sent = []
+
+    def backend(self):
+        from hil.transport.can.bus import Backend
+
+        link = self
+        link.opened += 1
+
+        class Fake(Backend):
+            def send(self, arbitration_id, data, is_extended_id):
+                import errno as _e
+                if link.down:
+                    raise OSError(_e.ENETDOWN, "Network is down")
+                if link.full:
+                    raise OSError(_e.ENOBUFS, "No buffer space available")
+                link.sent.append(arbitration_id)
+
+            def recv(self, timeout):
+                return None
+
+            def close(self):
+                pass
+
+        return Fake()
+
+
+def test_a_link_that_goes_down_is_reported_reopened_and_brought_up_again():
+    """ENETDOWN on a send: down at once (one event); a thread of the bus reopens it every
+    REOPEN_PERIOD while the sends keep failing; the first send that goes out brings it up."""
+    from hil.transport.can.bus import REOPEN_PERIOD, CanBus
+
+    link = _Link()
+    events = []
+    bus = CanBus(BusConfig(interface="virtual", channel="link", pace=False), link.backend(),
+                 opener=link.backend)
+    bus.on_link = events.append
+    assert not math.isnan(bus.send(0x100, b"\x01")) and not bus.link_down
+    link.down = True
+    t_down = time.monotonic()
+    assert math.isnan(bus.send(0x100, b"\x01"))
+    assert bus.link_down and [e["state"] for e in events] == ["down"]
+    assert "ENETDOWN" in events[0]["reason"] and events[0]["interface"] == "virtual"
+    wait_for(lambda: link.opened >= 4, 10.0, "three reopens while the link is down")
+    assert math.isnan(bus.send(0x100, b"\x01")) and bus.link_down
+    link.down = False
+    assert not math.isnan(bus.send(0x100, b"\x02"))
+    down_for = time.monotonic() - t_down
+    assert not bus.link_down and [e["state"] for e in events] == ["down", "up"]
+    # the first reopen at once, then one every REOPEN_PERIOD
+    assert 2 * REOPEN_PERIOD * 0.9 <= events[-1]["down_s"] <= down_for
+    opened = link.opened
+    st = bus.stats()
+    assert st["link_downs"] == 1 and st["reopens"] == opened - 1 >= 3
+    assert st["send_errors"] == st["link_errors"] == 2 and st["link_down"] == 0.0
+    assert st["down_s"] == pytest.approx(events[-1]["down_s"])
+    bus._reopener.join(timeout=10)  # up: the reopener ends by itself
+    assert not bus._reopener.is_alive() and link.opened == opened
+    bus.close()
+
+
+def test_a_full_send_queue_loses_the_frame_and_is_counted_but_is_not_a_link_down():
+    from hil.transport.can.bus import CanBus
+
+    link = _Link()
+    bus = CanBus(BusConfig(interface="virtual", channel="full", pace=False), link.backend(),
+                 opener=link.backend)
+    link.full = True
+    for _ in range(10):
+        assert math.isnan(bus.send(0x100, b"\x01"))
+    assert not bus.link_down and link.opened == 1
+    link.full = False
+    assert not math.isnan(bus.send(0x100, b"\x01"))
+    st = bus.stats()
+    assert st["send_queue_full"] == st["send_errors"] == 10 and st["link_downs"] == 0
+    bus.close()
+
+
+def test_sends_that_keep_failing_mark_the_link_down():
+    from hil.transport.can.bus import DOWN_AFTER, Backend, CanBus
+
+    class Broken(Backend):
+        def send(self, arbitration_id, data, is_extended_id):
+            raise RuntimeError("adapter unplugged")
+
+        def recv(self, timeout):
+            return None
+
+        def close(self):
+            pass
+
+    bus = CanBus(BusConfig(interface="virtual", channel="broken", pace=False), Broken())
+    for i in range(DOWN_AFTER):
+        assert not bus.link_down
+        bus.send(0x100, b"")
+    assert bus.link_down
+    bus.close()
+
+
+def test_error_frames_are_counted_by_kind():
+    import can as pycan
+
+    from hil.transport.can.bus import CanBus, _PythonCanBackend
+
+    class Wire:
+        def __init__(self, msgs):
+            self.msgs = list(msgs)
+
+        def recv(self, timeout):
+            return self.msgs.pop(0) if self.msgs else None
+
+        def shutdown(self):
+            pass
+
+    msgs = [pycan.Message(is_error_frame=True, arbitration_id=0x040),  # bus-off
+            pycan.Message(is_error_frame=True, arbitration_id=0x004 | 0x080),  # ctrl + bus error
+            pycan.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False),
+            pycan.Message(is_error_frame=True, arbitration_id=0x020)]  # no ack
+    bus = CanBus(BusConfig(interface="virtual", channel="errs", pace=False),
+                 _PythonCanBackend(Wire(msgs), kernel_errors=True))
+    f = bus.recv(0.1)
+    assert f is not None and f.arbitration_id == 0x123  # error frames are not data
+    assert bus.recv(0.1) is None
+    st = bus.stats()
+    assert st["error_frames"] == 4 and st["error_frames.bus_off"] == 1
+    assert st["error_frames.controller"] == st["error_frames.bus_error"] == 1
+    assert st["error_frames.no_ack"] == 1 and st["recv_skipped"] == 0
+    assert st["frames_received"] == 1 and st["errors"] == 0
+    bus.close()

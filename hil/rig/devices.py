@@ -17,7 +17,7 @@ from hil.rig.node import RigNode
 from hil.scenario.actuation import device_config, protocol_profile
 from hil.scenario.initial import initial_state
 from hil.transport.can.bus import CanBus, open_bus
-from hil.transport.can.config import BusConfig
+from hil.transport.can.config import node_bus_config
 
 __all__ = ["DevicesNode", "run_devices", "DRAIN_MAX"]
 
@@ -49,9 +49,8 @@ class DevicesNode(RigNode):
 
     def configure(self) -> None:
         # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
-        can = self.rig.can
-        self.bus = open_bus(BusConfig.from_dict({**can, "pace": can.get("pace",
-                                                                        not self.lockstep)}))
+        self.bus = open_bus(node_bus_config(self.rig.can, self.lockstep))
+        self.watch_link(self.bus)
 
     # -- parameters -------------------------------------------------------------------------
     def param_table(self) -> ParamTable:

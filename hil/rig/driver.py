@@ -34,7 +34,7 @@ from hil.scenario.initial import initial_state
 from hil.stats import LATENCY_MAX, LATENCY_MIN, Samples
 from hil.transport.can.bus import CanBus, open_bus
 from hil.transport.can.capture import CaptureWriter
-from hil.transport.can.config import BusConfig
+from hil.transport.can.config import node_bus_config
 
 __all__ = ["DriverNode", "Lockstep", "run_driver", "COMMAND_WAIT", "STATUS_WAIT"]
 
@@ -76,9 +76,8 @@ class DriverNode(RigNode):
 
     def configure(self) -> None:
         # in lockstep the bus time is simulated: frames go out unpaced (a step has 6 + 5 frames)
-        can = self.rig.can
-        self.bus = open_bus(BusConfig.from_dict({**can, "pace": can.get("pace",
-                                                                        not self.lockstep)}))
+        self.bus = open_bus(node_bus_config(self.rig.can, self.lockstep))
+        self.watch_link(self.bus)
         if self.run_dir and self.rig.capture:
             # under the launcher, which starts each run's can.log afresh, a restarted driver
             # appends to its predecessor's capture; run alone, a node starts its own

@@ -24,6 +24,7 @@ import faulthandler
 import json
 import os
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -120,6 +121,27 @@ class RigNode(abc.ABC):
         (the same path as a live set)."""
         for changes in self.schedule.due(t):
             self.params.apply(changes, "schedule", "schedule")
+
+    def watch_link(self, bus: Any) -> None:
+        """Report the CAN link of ``bus`` (a :class:`hil.transport.can.bus.CanBus`) going down
+        and coming back: on ``<node>/bus`` (recorded, summarized) and a line in the log; the
+        bus reopens itself meanwhile."""
+        bus.on_link = self._on_link
+
+    def _on_link(self, ev: dict[str, Any]) -> None:
+        _, t = self.param_where()
+        msg = {"t": float(t), "state": ev["state"], "reason": str(ev.get("reason", "")),
+               "down_s": float(ev.get("down_s", 0.0)), "interface": ev["interface"],
+               "channel": ev["channel"], "t_unix": time.time()}
+        try:
+            self.node.publish("bus", msg)
+        except Exception:  # a closing session: the log line still says it
+            pass
+        what = (f"down ({msg['reason']}): its watchdogs take over, the bus reopens itself"
+                if msg["state"] == "down" else f"back up after {msg['down_s']:.2f} s")
+        sys.stderr.write(f"{self.name}: CAN link {msg['interface']} {msg['channel']} "
+                         f"{what}\n")
+        sys.stderr.flush()
 
     def final_extra(self) -> dict[str, Any]:
         """What the node's final diag file holds besides its diag message (series too long

@@ -90,6 +90,7 @@ class Collector:
         self.diag: dict[str, dict] = {}
         self.params: list[dict] = []  # parameter events, accepted and refused
         self.faults: list[dict] = []  # faults the launcher injected (launcher/fault)
+        self.bus_events: list[dict] = []  # CAN links down / back up (driver|devices/bus)
         self.rejected: dict[str, int] = {}  # "node: topic (reason)" -> messages it refused
         self.last_seen: dict[str, float] = {}  # topic label -> monotonic time
         self.last_k: dict[str, int] = {}  # topic label -> highest step number seen
@@ -124,6 +125,8 @@ class Collector:
             self.params.append(msg)
         elif m == "fault":
             self.faults.append(msg)
+        elif m == "bus_event":
+            self.bus_events.append({**msg, "node": t.node})
         elif m == "rejected":
             what = f"{t.node}: {msg['topic']} ({msg['reason']})"
             self.rejected[what] = self.rejected.get(what, 0) + 1
@@ -134,6 +137,23 @@ class Collector:
         self.closed = True
         for s in self.steps.values():
             s.close()
+
+
+def can_link_summary(events: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per node: how often its CAN link went down, for how long in all, and every event
+    (``bus_down`` in the run's summary)."""
+    out: dict[str, Any] = {}
+    for e in sorted(events, key=lambda e: e["t_unix"]):
+        d = out.setdefault(e["node"], {"downs": 0, "down_s": 0.0, "down_at_end": False,
+                                       "events": []})
+        if e["state"] == "down":
+            d["downs"] += 1
+            d["down_at_end"] = True
+        else:
+            d["down_s"] += float(e["down_s"])
+            d["down_at_end"] = False
+        d["events"].append({k: e[k] for k in ("t", "state", "reason", "down_s", "t_unix")})
+    return out
 
 
 def _aligned(rows: np.ndarray, ks: np.ndarray, field: str, default: float = math.nan
@@ -225,6 +245,8 @@ def build_summary(scn: Any, col: Collector, dec: TopicDecoder, nodes: Mapping[st
     if col.faults:
         out["faults"] = [{k: f[k] for k in ("t", "kind", "node", "detail", "t_unix")}
                          for f in col.faults]
+    if col.bus_events:
+        out["can_link"] = can_link_summary(col.bus_events)
     sim_t = float(cols["t"][-1]) if len(ks) else 0.0
     out["timing"] = {"wall_time_s": wall, "real_time_factor": sim_t / wall if wall else None}
     return out

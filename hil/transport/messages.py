@@ -160,6 +160,15 @@ MESSAGES: dict[str, MessageType] = {m.name: m for m in (
         _f("detail", "", "what exactly (hil.scenario.faults.FaultSpec.describe)", "s"),
         _f("t_unix", "s", "wall time it was fired at", "F")),
         "A fault the launcher injected (a scenario's [[fault]])."),
+    MessageType("bus_event", 1, (
+        _f("t", "s", "the node's time (simulated in lockstep, the rig's clock on wall)", "F"),
+        _f("state", "", "down | up: the CAN link as the node's sends found it", "s"),
+        _f("reason", "", "why it went down (errno and the interface's message)", "s"),
+        _f("down_s", "s", "up: how long it was down (wall seconds); down: 0"),
+        _f("interface", "", "[rig.can] interface", "s"),
+        _f("channel", "", "[rig.can] channel", "s"),
+        _f("t_unix", "s", "wall time of the event", "F")),
+        "The CAN link of a node went down or came back (the node reopened its bus)."),
 )}
 
 _TYPES = {"f": (float, int), "F": (float, int), "i": (int,), "b": (bool,), "s": (str,),

@@ -48,6 +48,8 @@ TOPICS: tuple[Topic, ...] = (
     *(Topic(n, "rejected", "rejected", 0.0, f"messages {n} refused on its inputs: not from "
             "the rig (event topic)") for n in NODES),
     Topic("launcher", "fault", "fault", 0.0, "faults the launcher injected (event topic)"),
+    *(Topic(n, "bus", "bus_event", 0.0, f"{n}'s CAN link down or back up (event topic)")
+      for n in ("driver", "devices")),
 )
 _BY = {(t.node, t.name): t for t in TOPICS}
 

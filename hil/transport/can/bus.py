@@ -79,7 +79,14 @@ class Backend(abc.ABC):
     """Transport of one interface: raw send/recv, no pacing, no stats. Abstract: a back-end
     that leaves out a method fails when it is built."""
 
-    skipped = 0  # received datagrams/frames that were not classic data frames
+    skipped = 0  # received datagrams/frames that were not classic data frames (nor errors)
+    errors: dict[str, int] | None = None  # error frames received, by kind (ERROR_KINDS)
+
+    def count_error_frame(self, arbitration_id: int, classified: bool) -> None:
+        if self.errors is None:
+            self.errors = dict.fromkeys(ERROR_KINDS, 0)
+        for kind in (error_kinds(arbitration_id) if classified else ["unclassified"]):
+            self.errors[kind] += 1
 
     @abc.abstractmethod
     def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
@@ -148,9 +155,40 @@ def _age(stamp: float) -> float:
     return age if 0.0 <= age <= AGE_MAX else 0.0
 
 
-# errno of a socket whose interface is down (or was, and told the socket once): a CAN link
-# that may come back, not a broken bus
-LINK_ERRNOS = frozenset({errno.ENETDOWN})
+# errno of a socket whose interface is down (or was, and told the socket once) or gone: a
+# CAN link that may come back, not a broken bus
+LINK_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
+QUEUE_FULL_ERRNOS = frozenset({errno.ENOBUFS})  # the send queue is full: this frame is lost
+DOWN_AFTER = 3  # sends failing in a row (not for a full queue) mark the link down
+REOPEN_PERIOD = 0.25  # s: while the link is down, the bus is reopened this often
+
+# the classes of a kernel error frame (linux/can/error.h, CAN_ERR_* in the id): counted by kind
+ERROR_CLASSES = (("tx_timeout", 0x001), ("lost_arbitration", 0x002), ("controller", 0x004),
+                 ("protocol", 0x008), ("transceiver", 0x010), ("no_ack", 0x020),
+                 ("bus_off", 0x040), ("bus_error", 0x080), ("restarted", 0x100),
+                 ("counters", 0x200))
+ERROR_KINDS = tuple(k for k, _ in ERROR_CLASSES) + ("unclassified",)
+# interfaces whose error frames carry the kernel's CAN_ERR_* classes in their id
+_KERNEL_ERRORS = ("socketcan", "socketcand")
+
+
+def error_kinds(arbitration_id: int) -> list[str]:
+    """The classes of an error frame's id (``unclassified`` when none is set)."""
+    kinds = [k for k, bit in ERROR_CLASSES if arbitration_id & bit]
+    return kinds or ["unclassified"]
+
+
+def _close_quietly(backend: Backend) -> None:
+    try:
+        backend.close()
+    except Exception:
+        pass
+
+
+def _reason(e: BaseException) -> str:
+    code = _errno(e)
+    name = errno.errorcode.get(code, "") if code is not None else ""
+    return f"{name + ': ' if name else ''}{type(e).__name__}: {e}"
 
 
 def _errno(e: BaseException) -> int | None:
@@ -166,12 +204,14 @@ def _errno(e: BaseException) -> int | None:
 class _PythonCanBackend(Backend):
     """virtual and socketcan: python-can's own bus does everything."""
 
-    def __init__(self, bus: Any, wall_stamps: bool = False) -> None:
+    def __init__(self, bus: Any, wall_stamps: bool = False,
+                 kernel_errors: bool = False) -> None:
         import can
 
         self._can = can
         self._bus = bus
         self._wall = wall_stamps  # msg.timestamp is time.time() at arrival (socketcan, virtual)
+        self._kernel_errors = kernel_errors  # error frames carry CAN_ERR_* classes in their id
 
     def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
         self._bus.send(self._can.Message(arbitration_id=arbitration_id, data=data,
@@ -183,10 +223,13 @@ class _PythonCanBackend(Backend):
             msg = self._bus.recv(timeout)
             if msg is None:
                 return None
-            if not (msg.is_error_frame or msg.is_remote_frame or msg.is_fd):
+            if msg.is_error_frame:
+                self.count_error_frame(msg.arbitration_id, self._kernel_errors)
+            elif not (msg.is_remote_frame or msg.is_fd):
                 age = _age(msg.timestamp) if self._wall else 0.0
                 return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, age
-            self.skipped += 1
+            else:
+                self.skipped += 1
             if deadline is not None:
                 timeout = max(0.0, deadline - time.monotonic())
 
@@ -308,9 +351,23 @@ class CanBus:
         sleep: Callable[[float], None] | None = None,
         capture: CaptureWriter | None = None,
         load_window: float = LOAD_WINDOW,
+        opener: Callable[[], Backend] | None = None,
     ) -> None:
+        """``opener`` makes a fresh back-end of the same interface: with it, a bus whose link
+        went down reopens itself (see :attr:`link_down`)."""
         self._cfg = config
         self._backend = backend
+        self._opener = opener
+        self.on_link: Callable[[dict[str, Any]], None] | None = None
+        self._down_since: float | None = None  # bus clock: the link is down since then
+        self._down_reason = ""
+        self._fail_streak = 0
+        self._up = threading.Event()  # set while the link is up (the reopener waits on it)
+        self._up.set()
+        self._reopener: threading.Thread | None = None
+        self._down_total = 0.0
+        self._skipped_before = 0  # counted by back-ends this bus replaced (reopens)
+        self._errors_before: dict[str, int] = dict.fromkeys(ERROR_KINDS, 0)
         self._clock = clock or time.monotonic
         self._sleep = sleep or time.sleep
         self._capture = capture
@@ -320,7 +377,8 @@ class CanBus:
         self._closed = False
         self._n = dict.fromkeys(("frames_sent", "frames_received", "bits_sent",
                                  "bits_received", "send_errors", "recv_errors",
-                                 "link_errors", "capture_errors"), 0)
+                                 "link_errors", "send_queue_full", "capture_errors",
+                                 "link_downs", "reopens", "reopen_failures"), 0)
         with _OPEN_LOCK:
             _OPEN[id(self)] = self
 
@@ -348,10 +406,11 @@ class CanBus:
                 now = sleep_until(start, clock, self._sleep)
         try:
             self._backend.send(arbitration_id, data, is_extended_id)
-        except Exception:  # transport failure (CanError, OSError, closed socket): data
-            with self._lock:
-                self._n["send_errors"] += 1
+        except Exception as e:  # transport failure (CanError, OSError, closed socket): data
+            self._send_failed(now, e)
             return math.nan
+        if self._fail_streak or self._down_since is not None:
+            self._link_ok(now)
         self._pacer.occupy(now, bits)
         with self._lock:
             self._n["frames_sent"] += 1
@@ -368,6 +427,12 @@ class CanBus:
             raise BusClosedError(f"recv on a closed bus ({self._cfg.interface} "
                                  f"{self._cfg.channel})")
         t_call = time.monotonic()
+        if self._down_since is not None:
+            # the link is down: the back-end may answer at once with nothing (a closed
+            # connection reads empty) or be replaced under this call; read at a bounded pace
+            pause = 0.05 if timeout is None else min(timeout, 0.05)
+            self._sleep(pause)
+            timeout = None if timeout is None else max(0.0, timeout - pause)
         try:
             got = self._backend.recv(timeout)
         except Exception as e:
@@ -378,10 +443,13 @@ class CanBus:
             # (python-can's CanOperationError): counted, never raised into the node's loop,
             # which reads on; a receive that keeps failing waits out its timeout rather than
             # spin (the bus is quiet until it comes back)
+            link = _errno(e) in LINK_ERRNOS
             with self._lock:
                 self._n["recv_errors"] += 1
-                if _errno(e) in LINK_ERRNOS:
+                if link:
                     self._n["link_errors"] += 1
+            if link:
+                self._link_lost(self._clock(), _reason(e))
             if timeout is not None:
                 left = timeout - (time.monotonic() - t_call)
                 if left > 0:
@@ -390,6 +458,8 @@ class CanBus:
         if got is None:
             return None
         t = self._clock()
+        if self._down_since is not None:  # a frame came in: the link is back
+            self._link_ok(t)
         arbitration_id, data, ext, age = got
         try:
             bits = frame_bits(arbitration_id, data, ext)
@@ -403,6 +473,92 @@ class CanBus:
         if self._capture is not None:
             self._write_capture(frame)
         return frame
+
+    # -- the link: down on a link errno (or DOWN_AFTER failed sends), up on a good send ------
+    @property
+    def link_down(self) -> bool:
+        """The link is down: the interface reported it (ENETDOWN, ENODEV) or sends keep
+        failing. Sends go on failing (counted, NaN); a thread of the bus reopens it every
+        REOPEN_PERIOD (an adapter unplugged, a remote daemon gone: opening may take its
+        time, never on the sending thread); the first send that goes out, or frame that
+        comes in, brings it up."""
+        return self._down_since is not None
+
+    def _send_failed(self, now: float, e: BaseException) -> None:
+        code = _errno(e)
+        with self._lock:
+            self._n["send_errors"] += 1
+            if code in QUEUE_FULL_ERRNOS:  # the queue is full, the link is up: a lost frame
+                self._n["send_queue_full"] += 1
+                return
+            if code in LINK_ERRNOS:
+                self._n["link_errors"] += 1
+            self._fail_streak += 1
+            streak = self._fail_streak
+        if code in LINK_ERRNOS or streak >= DOWN_AFTER:
+            self._link_lost(now, _reason(e))
+
+    def _link_lost(self, now: float, reason: str) -> None:
+        with self._lock:
+            if self._down_since is not None:
+                return
+            self._down_since = now
+            self._down_reason = reason
+            self._n["link_downs"] += 1
+            self._up.clear()
+            if self._opener is not None and not self._closed and (
+                    self._reopener is None or not self._reopener.is_alive()):
+                self._reopener = threading.Thread(target=self._reopen_until_up, daemon=True,
+                                                  name="can-reopen")
+                self._reopener.start()
+        self._tell({"state": "down", "t": now, "reason": reason})
+
+    def _link_ok(self, now: float) -> None:
+        with self._lock:
+            self._fail_streak = 0
+            since = self._down_since
+            if since is None:
+                return
+            self._down_since = None
+            self._down_total += now - since
+            self._up.set()
+        self._tell({"state": "up", "t": now, "down_s": now - since,
+                    "reason": self._down_reason})
+
+    def _reopen_until_up(self) -> None:
+        """While the link is down: a fresh back-end in place of the current one (the
+        sending and receiving threads move to it with their next call), then REOPEN_PERIOD
+        for a send to go out on it, and again."""
+        assert self._opener is not None
+        while not self._closed and not self._up.is_set():
+            try:
+                fresh = self._opener()
+            except Exception:  # the adapter (daemon, driver) is still gone: tried again later
+                with self._lock:
+                    self._n["reopen_failures"] += 1
+                self._up.wait(REOPEN_PERIOD)
+                continue
+            if self._closed:
+                _close_quietly(fresh)
+                return
+            old, self._backend = self._backend, fresh
+            with self._lock:
+                self._n["reopens"] += 1
+                self._skipped_before += old.skipped
+                for k, v in (old.errors or {}).items():
+                    self._errors_before[k] += v
+            _close_quietly(old)
+            self._up.wait(REOPEN_PERIOD)
+
+    def _tell(self, event: dict[str, Any]) -> None:
+        cb = self.on_link
+        if cb is None:
+            return
+        c = self._cfg
+        try:
+            cb({**event, "interface": c.interface, "channel": str(c.channel)})
+        except Exception:  # a listener's failure must not stop the bus
+            pass
 
     def _write_capture(self, frame: Frame) -> None:
         assert self._capture is not None
@@ -424,7 +580,15 @@ class CanBus:
         with self._lock:
             out: dict[str, float] = dict(self._n)
             out["load"] = self._meter.load(now)
-        out["recv_skipped"] = self._backend.skipped
+            down = self._down_since
+            out["link_down"] = float(down is not None)
+            out["down_s"] = self._down_total + (now - down if down is not None else 0.0)
+        be = self._backend
+        out["recv_skipped"] = self._skipped_before + be.skipped
+        kinds = be.errors or {}
+        for k in ERROR_KINDS:
+            out[f"error_frames.{k}"] = self._errors_before[k] + kinds.get(k, 0)
+        out["error_frames"] = sum(out[f"error_frames.{k}"] for k in ERROR_KINDS)
         out["errors"] = (out["send_errors"] + out["recv_errors"] + out["recv_skipped"]
                          + out["capture_errors"])
         return out
@@ -434,6 +598,7 @@ class CanBus:
         if self._closed:
             return
         self._closed = True
+        self._up.set()  # the reopener, if any, ends
         with _OPEN_LOCK:
             _OPEN.pop(id(self), None)
         try:
@@ -476,7 +641,8 @@ def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
     # a CAN_RAW socket's default buffer holds ~280 frames (212992 B): a burst of 300
     # was lost on a real vcan0 (tests/test_canbus.py, in the hil vm guest)
     _raise_rcvbuf(bus.socket)
-    return _PythonCanBackend(bus, wall_stamps=True)  # the kernel's receive timestamps
+    # the kernel's receive timestamps; error frames with the kernel's CAN_ERR_* classes
+    return _PythonCanBackend(bus, wall_stamps=True, kernel_errors=True)
 
 
 def _open_python_can(cfg: BusConfig, can: Any) -> Backend:
@@ -494,7 +660,8 @@ def _open_python_can(cfg: BusConfig, can: Any) -> Backend:
         where = f" {cfg.channel}" if cfg.channel is not None else ""
         raise BusUnavailable(f"cannot open {cfg.interface}{where}: {type(e).__name__}: "
                              f"{e}") from e
-    return _PythonCanBackend(bus, wall_stamps=cfg.interface in WALL_STAMPED)
+    return _PythonCanBackend(bus, wall_stamps=cfg.interface in WALL_STAMPED,
+                             kernel_errors=cfg.interface in _KERNEL_ERRORS)
 
 
 # interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory; every
@@ -522,6 +689,7 @@ def open_bus(
         import can
     except ImportError as e:  # pragma: no cover - a dependency of the project
         raise BusUnavailable(f"python-can is not installed: {e}") from e
-    backend = BACKENDS.get(cfg.interface, _open_python_can)(cfg, can)
+    factory = BACKENDS.get(cfg.interface, _open_python_can)
+    backend = factory(cfg, can)
     return CanBus(cfg, backend, clock=clock, sleep=sleep, capture=capture,
-                  load_window=load_window)
+                  load_window=load_window, opener=lambda: factory(cfg, can))

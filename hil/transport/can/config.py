@@ -208,6 +208,15 @@ class BusConfig:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
+def node_bus_config(can: Mapping[str, Any], lockstep: bool) -> BusConfig:
+    """The bus a rig node opens from ``[rig.can]``: paced as the bitrate allows unless the
+    table says ``pace``, or the rig runs in lockstep (bus time is simulated: a step's frames
+    go out at once), or the interface is a real controller (it paces on the wire)."""
+    interface = can.get("interface", BusConfig.interface)
+    default = not lockstep and not (isinstance(interface, str) and paces_itself(interface))
+    return BusConfig.from_dict({**can, "pace": can.get("pace", default)})
+
+
 def _parse_int(key: str, s: str) -> int:
     try:
         return int(s.strip().replace("_", ""), 10)
