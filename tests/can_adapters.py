@@ -189,6 +189,8 @@ class SocketcandServer:
         self.frames = 0  # frames relayed (sent by a client)
         self.errors = 0  # lines answered with an error
         self.opened = 0  # clients that opened the channel
+        self.is_down = False  # the bus is down: connections closed, new ones refused
+        self._conns: list = []
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._accept, daemon=True,
                                           name="socketcand-accept")]
@@ -201,6 +203,11 @@ class SocketcandServer:
                 conn, _ = self._srv.accept()
             except OSError:
                 continue
+            if self.is_down:  # as socketcand with its CAN interface down: no bus to open
+                conn.close()
+                continue
+            with self._lock:
+                self._conns.append(conn)
             th = threading.Thread(target=self._serve, args=(conn,), daemon=True,
                                   name="socketcand-client")
             self._threads.append(th)
@@ -237,6 +244,8 @@ class SocketcandServer:
             with self._lock:
                 if conn in self._clients:
                     self._clients.remove(conn)
+                if conn in self._conns:
+                    self._conns.remove(conn)
             conn.close()
 
     def _command(self, conn, state: str, line: str) -> str:
@@ -273,6 +282,21 @@ class SocketcandServer:
                     pass
             return state
         return self._error(conn, state, f"unexpected '{line}'")
+
+    def set_down(self, down: bool) -> None:
+        """Take the bus down (every connection is closed, new ones are refused) or bring it
+        back (clients connect again)."""
+        import socket
+
+        self.is_down = down
+        if down:
+            with self._lock:
+                conns = list(self._conns)
+            for c in conns:
+                try:
+                    c.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
 
     def _error(self, conn, state: str, why: str) -> str:
         self.errors += 1

@@ -130,6 +130,9 @@ class BackendSuite:
             waited = time.monotonic() - t_sent
             assert late is not None and late.arbitration_id == 0x102 + i
             assert 0.0 <= late.age <= waited + 0.05, (late.age, waited)
+            if late.stamp is not None:  # the interface's stamp: when it arrived (captures)
+                assert abs((time.time() - late.stamp) - late.age) < 0.05, (late.stamp,
+                                                                           late.age)
             ages.append(late.age)
             if late.age >= 0.45:
                 break

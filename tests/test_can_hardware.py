@@ -440,3 +440,93 @@ def test_error_frames_are_counted_by_kind():
     assert st["error_frames.no_ack"] == 1 and st["recv_skipped"] == 0
     assert st["frames_received"] == 1 and st["errors"] == 0
     bus.close()
+
+
+@pytest.mark.slow  # a wall-clock rig with its remote bus down for 2 s
+def test_a_wall_run_flies_through_its_remote_bus_going_down_for_two_seconds(tmp_path):
+    """The socketcand daemon takes the bus down for 2 s mid-run (every connection closed,
+    new ones refused): the driver reports bus_down within 0.5 s, the devices go to their
+    watchdog output, every node reconnects by itself within 1 s of the bus coming back, and
+    the run flies on to its end."""
+    with SocketcandServer("can0") as daemon:
+        can = {"interface": "socketcand", "channel": "can0",
+               "options": {"host": "127.0.0.1", "port": daemon.port}}
+        scn = load_scenario("figure8", {"rig": {**isolated_rig(tmp_path.name), "clock": "wall",
+                                                "can": can}, "run": {"duration": 14.0}})
+        box: dict = {}
+        th = threading.Thread(target=lambda: box.update(res=launch(scn, tmp_path / "run",
+                                                                   progress=False)))
+        th.start()
+        wait_for(lambda: daemon.frames > 400 or not th.is_alive(), 120.0,
+                 "the rig's frames through the daemon (the run going)")
+        t_down = time.time()
+        daemon.set_down(True)
+        time.sleep(2.0)  # the fault: two seconds without a bus
+        t_up = time.time()
+        daemon.set_down(False)
+        th.join(timeout=120)
+    res = box["res"]
+    assert res.ok, res.summary["nodes"]
+    link = res.summary["can_link"]
+    for node in ("driver", "devices"):
+        ev = link[node]["events"]
+        assert [e["state"] for e in ev] == ["down", "up"], (node, ev)
+        assert 0.0 <= ev[0]["t_unix"] - t_down <= 0.5, (node, ev[0]["t_unix"] - t_down)
+        assert 0.0 <= ev[1]["t_unix"] - t_up <= 1.0, (node, ev[1]["t_unix"] - t_up)
+        assert link[node]["downs"] == 1 and not link[node]["down_at_end"]
+    devs = res.summary["node_counters"]["devices"]
+    assert devs["watchdog.esc.trips"] >= 1  # no command for 2 s: the ESC's safe output
+    steps = res.summary["steps"]
+    assert steps["truth"] >= 0.95 * 14.0 * 10  # the run went on to its end
+    assert res.summary["failed_nodes"] == []
+    drv = res.summary["node_stats"]["driver"]
+    assert drv["bus.reopens"] >= 1 and drv["bus.link_down"] == 0.0
+
+
+# --------------------------------------------------------------------------- timestamps
+
+
+def test_an_adapters_own_clock_times_the_capture():
+    """Frames stamped by an adapter's clock (its own epoch): the capture keeps the adapter's
+    spacing (1 ms), not the host's read times, anchored to the Unix clock at the first frame;
+    a clock that jumps back (the adapter restarted) is anchored anew."""
+    import can as pycan
+
+    from hil.transport.can.bus import CanBus, DeviceClock, _PythonCanBackend
+    from hil.transport.can.capture import CaptureWriter, read_capture
+
+    clock = DeviceClock()
+    assert clock.to_unix(0.0) is None  # no timestamp
+    t0 = clock.to_unix(5000.0, now=1e9)
+    assert t0 == 1e9 and clock.to_unix(5000.25, now=1e9 + 0.3) == 1e9 + 0.25
+    assert clock.to_unix(5003.0, now=1e9 + 4.0) == 1e9 + 3.0  # read 1 s late: its real time
+    assert clock.to_unix(12.0, now=1e9 + 5.0) == 1e9 + 5.0  # the adapter restarted
+
+    class Wire:
+        def __init__(self):
+            self.msgs = [pycan.Message(timestamp=777.0 + 0.001 * i, arbitration_id=0x200 + i,
+                                       data=b"\x01") for i in range(5)]
+
+        def recv(self, timeout):
+            time.sleep(0.01)  # the host reads 10 ms apart
+            return self.msgs.pop(0) if self.msgs else None
+
+        def shutdown(self):
+            pass
+
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "hw.log"
+        with CaptureWriter(path) as cap, CanBus(
+                BusConfig(interface="virtual", channel="hw", pace=False),
+                _PythonCanBackend(Wire()), capture=cap) as bus:
+            got = [bus.recv(1.0) for _ in range(5)]
+        frames = read_capture(path)
+    assert all(f is not None and f.stamp is not None for f in got)
+    gaps = [b.t - a.t for a, b in zip(frames, frames[1:])]
+    assert gaps == pytest.approx([0.001] * 4, abs=1e-5)  # the adapter's spacing
+    reads = [b.t - a.t for a, b in zip(got, got[1:])]
+    assert min(reads) >= 0.009  # the host's were 10 ms
+    assert abs(frames[0].t - time.time()) < 5.0  # on the Unix clock

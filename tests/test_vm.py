@@ -499,6 +499,29 @@ def _node_process(name: str, scenario: str, run_dir: str) -> None:
         raise SystemExit(code)
 
 
+def _watch_iff_up(channel: str, flips: list, stop: threading.Event) -> None:
+    """Append (time.monotonic(), up) each time IFF_UP of ``channel`` changes (every 2 ms)."""
+    path = Path(f"/sys/class/net/{channel}/flags")
+    last = None
+    while not stop.is_set():
+        up = bool(int(path.read_text(), 16) & 0x1)
+        if up != last:
+            flips.append((time.monotonic(), up))
+            last = up
+        time.sleep(0.002)
+
+
+def _error_frames(channel: str, classes: tuple[int, ...]) -> None:
+    """Error frames on a socketcan interface, one per CAN_ERR_* class, through python-can's
+    own socketcan (the id carries the class, CAN_ERR_FLAG set by python-can)."""
+    import can
+
+    with can.Bus(interface="socketcan", channel=channel) as raw:
+        for cls in classes:
+            raw.send(can.Message(arbitration_id=cls, is_error_frame=True, is_extended_id=False,
+                                 data=bytes(8)))
+
+
 def _settled_neutral(frames: list, ids: dict[str, int], tol: float = 0.02) -> bool:
     """The last frame of every FIN command is within ``tol`` rad of 0 and the last ESC
     setpoint at least 200 rev/min below the 1525 limit."""
@@ -525,12 +548,14 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     test as the controller (Zenoh) and as a listener on the bus. Commands beyond the limits
     are limited, a NaN command is rejected, silence trips the watchdog to neutral, every frame
     passes checksum and counter checks, and the driver's capture reads back. Then the
-    ``bus_down`` fault: the launcher's injector takes vcan0 down for 1 s under the flying
+    ``bus_down`` fault: the launcher's injector takes vcan0 down for 2 s under the flying
     driver and devices, then up; every process lives through it (the kernel's ENETDOWN on a
-    socket is counted, not raised), the frames that could not go out are counted (and not
-    captured as sent), the devices' watchdogs trip, and once the link is back the devices
-    follow the driver's commands again. (One test: the nodes are forked, which must happen
-    before this process has any Zenoh thread.)"""
+    socket is counted, not raised), both report bus_down within 0.5 s and the link back
+    within 1 s of it (their <node>/bus events), the frames that could not go out are counted
+    (and not captured as sent), the devices' watchdogs trip, and once the link is back the
+    devices follow the driver's commands again. Error frames on the bus (bus-off, a
+    controller problem, no ACK) are counted by the driver by kind. (One test: the nodes are
+    forked, which must happen before this process has any Zenoh thread.)"""
     from drivers.codec import FrameDecoder, load_database
     from hil.results.rundir import write_scenario
     from hil.rig import faults as faults_module
@@ -577,11 +602,14 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     cmd = dict(k=0, t=0.0, t_ref=0.0, n=1800.0, delta_s=0.4, delta_r=-0.4, ex=0.0, ey=0.0, ez=0.0,
                h_u=0.0, h_q=0.0, h_r=0.0, hf_u=0.0, hf_q=0.0, hf_r=0.0, tau_u=0.0, tau_q=0.0,
                tau_r=0.0, status=0, t_nav_pub=0.0)
-    (down,) = parse_faults([{"t": 0.0, "kind": "bus_down", "duration": 1.0}])
+    (down,) = parse_faults([{"t": 0.0, "kind": "bus_down", "duration": 2.0}])
     marks: dict[str, float] = {}
+    link_events: list = []
+    flips: list = []  # (time.monotonic(), IFF_UP) at each change of vcan0's flags
     link = faults_module._link
 
     def timed_link(channel, state):  # when the link really went down, and came up
+        marks[f"{state}_asked"] = time.monotonic()
         if state == "up":
             marks["up"] = time.monotonic()
         link(channel, state)
@@ -590,6 +618,8 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
 
     try:
         with Participant("controller", scn.rig) as node:
+            for who in ("driver", "devices"):
+                node.subscribe(who, "bus", lambda m, who=who: link_events.append((who, m)))
             assert node.wait_matching("controller", "command", 90.0), "driver never subscribed"
             wait_for(lambda: any(fr.arbitration_id == ids["ESC_Status"] for _, fr in frames),
                      120.0, "the devices' first ESC_Status on the bus", poll=0.1)
@@ -604,13 +634,19 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
             wait_for(lambda: _settled_neutral(list(frames), ids), 90.0,
                      "neutral on the bus (fins at 0, the thruster ramped down)", poll=0.1)
             assert all(p.is_alive() for p in procs), "a node died"
+            _error_frames("vcan0", (0x040, 0x004, 0x020))  # bus-off, controller, no ACK
             cut = len(frames)  # the frames above are checked below; then the bus_down fault
             inj = FaultInjector((down,), node.session, scn.rig, lambda n: None, lambda: 1e9,
                                 threading.Event())
             faults_module._link = timed_link
+            # when the kernel really took the link down and up (ip itself takes most of a
+            # second to run in the emulated guest): IFF_UP of the interface, watched
+            watch = threading.Thread(target=_watch_iff_up, args=("vcan0", flips, stop),
+                                     daemon=True)
+            watch.start()
             fire = threading.Thread(target=inj._fire, args=(down,), daemon=True)
             k = 10
-            for i in range(40):  # 4 s of valid commands at 10 Hz: the link goes down at 1 s
+            for i in range(50):  # 5 s of valid commands at 10 Hz: the link is down from 1 s to 3 s
                 if i == 10:
                     fire.start()
                 node.publish("command", {**cmd, "k": k + i, "t": 0.1 * (k + i), "n": 800.0,
@@ -619,7 +655,7 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
                 time.sleep(0.1)
             fire.join(timeout=30)
             inj.finish()
-            assert inj.errors == [] and set(marks) == {"down", "up"}, (inj.errors, marks)
+            assert inj.errors == [] and {"down", "up"} <= set(marks), (inj.errors, marks)
             assert all(p.is_alive() for p in procs), "a node died in the outage"
     finally:
         faults_module._link = link
@@ -703,6 +739,24 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
                 and marks["down"] + 0.05 < x.t - off < marks["up"]]
     devs = json.loads((tmp_path / "devices-diag.json").read_text())
     assert devs["stats"]["bus.send_errors"] >= 1, devs["stats"]
-    assert devs["counters"]["watchdog.esc.trips"] >= 1  # no command for 1 s: safe output
+    assert devs["counters"]["watchdog.esc.trips"] >= 1  # no command for 2 s: safe output
+    # both nodes said so: down within 0.5 s of the link going down, up within 1 s of it
+    # coming back (their <node>/bus events, stamped in Unix time)
+    off = time.time() - time.monotonic()
+    went_down = next(t for t, up in flips if not up)
+    came_up = next(t for t, up in flips if up and t > went_down)
+    for who in ("driver", "devices"):
+        ev = [m for w, m in link_events if w == who]
+        told = [(m["state"], round(m["t_unix"] - off - went_down, 3),
+                 round(m["down_s"], 3), m["reason"][:70]) for m in ev]
+        assert [m["state"] for m in ev] == ["down", "up"], (who, told, flips)
+        # from the moment the kernel took the link down, and brought it back
+        assert -0.01 <= ev[0]["t_unix"] - (went_down + off) <= 0.5, (who, told, flips)
+        assert -0.01 <= ev[1]["t_unix"] - (came_up + off) <= 1.0, (who, told, flips)
+        assert "ENETDOWN" in ev[0]["reason"] and ev[1]["down_s"] >= 1.5
+    # the error frames, by kind
+    assert drv["bus"]["error_frames.bus_off"] == 1, drv["bus"]
+    assert drv["bus"]["error_frames.controller"] == 1
+    assert drv["bus"]["error_frames.no_ack"] == 1
     assert {x.arbitration_id for x in cap if x.is_rx} >= {ids["ESC_Status"], ids["FIN1_Status"]}
 

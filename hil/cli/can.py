@@ -36,18 +36,20 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     """``--bus KEY=VALUE`` (repeatable): the keys of :class:`hil.transport.can.config.BusConfig`."""
     parser.add_argument(
         "--bus", action="append", default=[], metavar="KEY=VALUE",
-        help="bus option, repeatable: interface=udp_multicast|virtual|socketcan, channel=..., "
-             "port=..., bitrate=..., pace=true|false (default: udp_multicast on the rig's "
-             "group ff01::7079:6863:616e port 43113, 1 Mbit/s)")
+        help="bus option, repeatable: interface=udp_multicast|virtual|socketcan or any "
+             "python-can interface (pcan, kvaser, slcan, gs_usb, socketcand, ...), "
+             "channel=..., port=..., bitrate=..., pace=true|false, options.KEY=VALUE "
+             "(python-can's keyword arguments) (default: udp_multicast on the rig's group "
+             "ff01::7079:6863:616e port 43113, 1 Mbit/s)")
 
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     """The :class:`BusConfig` of ``--bus`` options (later ones win)."""
     try:
-        return BusConfig.from_dict(dict(parse_assignments(getattr(args, "bus", None) or [],
-                                                          "--bus")))
+        over = dict(parse_assignments(getattr(args, "bus", None) or [], "--bus"))
     except OptionError as e:
         raise BusConfigError(str(e)) from None
+    return BusConfig.from_dict(_nest_options(over))
 
 
 def _describe(cfg: BusConfig) -> str:

@@ -81,6 +81,9 @@ class Backend(abc.ABC):
 
     skipped = 0  # received datagrams/frames that were not classic data frames (nor errors)
     errors: dict[str, int] | None = None  # error frames received, by kind (ERROR_KINDS)
+    # the interface's timestamp of the frame the last recv returned, on the Unix clock
+    # (None: none given); see Frame.stamp
+    last_stamp: float | None = None
 
     def count_error_frame(self, arbitration_id: int, classified: bool) -> None:
         if self.errors is None:
@@ -149,6 +152,31 @@ _STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec
 AGE_MAX = 60.0  # s: an age past this is a clock step, not a frame that old (taken as 0)
 
 
+class DeviceClock:
+    """An adapter's own timestamps (its clock, its epoch) on the Unix clock: anchored at the
+    first frame to the time it was read, then advanced by the adapter's own differences (its
+    spacing of frames, not the host's read times); anchored anew when a frame would map more
+    than ``slack`` s into the future or more than AGE_MAX s into the past (the adapter
+    restarted, a reopened bus; a reader that stalls keeps its frames' real times). None for
+    no timestamp (0)."""
+
+    def __init__(self, slack: float = 1.0) -> None:
+        self.slack = slack
+        self._anchor: tuple[float, float] | None = None  # (device stamp, Unix time)
+
+    def to_unix(self, stamp: float, now: float | None = None) -> float | None:
+        if not (stamp > 0.0 and math.isfinite(stamp)):
+            return None
+        now = time.time() if now is None else now
+        a = self._anchor
+        if a is not None:
+            t = a[1] + (stamp - a[0])
+            if now - AGE_MAX <= t <= now + self.slack:
+                return t
+        self._anchor = (stamp, now)
+        return now
+
+
 def _age(stamp: float) -> float:
     """Seconds since ``stamp`` (time.time() base), 0.0 if it is in the future or absurd."""
     age = time.time() - stamp
@@ -161,6 +189,7 @@ LINK_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
 QUEUE_FULL_ERRNOS = frozenset({errno.ENOBUFS})  # the send queue is full: this frame is lost
 DOWN_AFTER = 3  # sends failing in a row (not for a full queue) mark the link down
 REOPEN_PERIOD = 0.25  # s: while the link is down, the bus is reopened this often
+EMPTY_AFTER = 50  # receives answered "nothing" at once in a row: the link is lost
 
 # the classes of a kernel error frame (linux/can/error.h, CAN_ERR_* in the id): counted by kind
 ERROR_CLASSES = (("tx_timeout", 0x001), ("lost_arbitration", 0x002), ("controller", 0x004),
@@ -212,6 +241,7 @@ class _PythonCanBackend(Backend):
         self._bus = bus
         self._wall = wall_stamps  # msg.timestamp is time.time() at arrival (socketcan, virtual)
         self._kernel_errors = kernel_errors  # error frames carry CAN_ERR_* classes in their id
+        self._clock = DeviceClock()  # an adapter's own clock -> Unix time (not wall_stamps)
 
     def send(self, arbitration_id: int, data: bytes, is_extended_id: bool) -> None:
         self._bus.send(self._can.Message(arbitration_id=arbitration_id, data=data,
@@ -226,7 +256,14 @@ class _PythonCanBackend(Backend):
             if msg.is_error_frame:
                 self.count_error_frame(msg.arbitration_id, self._kernel_errors)
             elif not (msg.is_remote_frame or msg.is_fd):
-                age = _age(msg.timestamp) if self._wall else 0.0
+                stamp = float(msg.timestamp or 0.0)
+                if self._wall:
+                    age = _age(stamp)
+                    self.last_stamp = stamp if age > 0.0 or stamp > 0.0 and \
+                        abs(time.time() - stamp) <= AGE_MAX else None
+                else:
+                    age = 0.0
+                    self.last_stamp = self._clock.to_unix(stamp)
                 return msg.arbitration_id, bytes(msg.data), msg.is_extended_id, age
             else:
                 self.skipped += 1
@@ -303,13 +340,17 @@ class _UdpBackend(Backend):
             if not ready:
                 return None
             age = 0.0
+            stamp = None
             if self._stamped:
                 payload, anc, _, sender = rx.recvmsg(4096, _STAMP_SPACE)
                 for level, kind, data in anc:
                     if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS \
                             and len(data) >= 16:
                         sec, ns = struct.unpack_from("qq", data)
-                        age = _age(sec + ns * 1e-9)
+                        stamp = sec + ns * 1e-9
+                        age = _age(stamp)
+                        if age == 0.0 and abs(time.time() - stamp) > AGE_MAX:
+                            stamp = None
             else:
                 payload, sender = rx.recvfrom(4096)
             if not (self._own and sender[1] == self._own_port):
@@ -319,6 +360,7 @@ class _UdpBackend(Backend):
                     msg = None
                 if msg is not None and not (msg.is_error_frame or msg.is_remote_frame
                                             or msg.is_fd):
+                    self.last_stamp = stamp
                     return msg.arbitration_id, bytes(msg.data), bool(msg.is_extended_id), age
                 self.skipped += 1
             if deadline is not None:
@@ -362,6 +404,7 @@ class CanBus:
         self._down_since: float | None = None  # bus clock: the link is down since then
         self._down_reason = ""
         self._fail_streak = 0
+        self._empty_streak = 0  # receives that returned nothing long before their timeout
         self._up = threading.Event()  # set while the link is up (the reopener waits on it)
         self._up.set()
         self._reopener: threading.Thread | None = None
@@ -433,8 +476,9 @@ class CanBus:
             pause = 0.05 if timeout is None else min(timeout, 0.05)
             self._sleep(pause)
             timeout = None if timeout is None else max(0.0, timeout - pause)
+        be = self._backend
         try:
-            got = self._backend.recv(timeout)
+            got = be.recv(timeout)
         except Exception as e:
             if self._closed:  # closed by another thread while waiting
                 return None
@@ -456,7 +500,16 @@ class CanBus:
                     self._sleep(min(left, 0.05))
             return None
         if got is None:
+            # a back-end that answers "nothing" at once, again and again, has lost its link
+            # without saying so (a socketcand connection the daemon closed reads empty): down
+            early = timeout is not None and timeout > 0 and \
+                time.monotonic() - t_call < 0.5 * timeout
+            self._empty_streak = self._empty_streak + 1 if early else 0
+            if self._empty_streak >= EMPTY_AFTER and self._down_since is None:
+                self._link_lost(self._clock(), "the interface returns nothing at once, "
+                                               f"{EMPTY_AFTER} times in a row (connection lost)")
             return None
+        self._empty_streak = 0
         t = self._clock()
         if self._down_since is not None:  # a frame came in: the link is back
             self._link_ok(t)
@@ -469,7 +522,7 @@ class CanBus:
             self._n["frames_received"] += 1
             self._n["bits_received"] += bits
             self._meter.add(t, bits)
-        frame = Frame(t, arbitration_id, data, ext, True, age)
+        frame = Frame(t, arbitration_id, data, ext, True, age, be.last_stamp)
         if self._capture is not None:
             self._write_capture(frame)
         return frame

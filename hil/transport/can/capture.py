@@ -67,7 +67,7 @@ class CaptureWriter:
             return
         if rx is not None:
             frame = frame._replace(is_rx=bool(rx))
-        msg = self._can.Message(timestamp=frame.t + self._offset,
+        msg = self._can.Message(timestamp=self._time(frame),
                                 arbitration_id=frame.arbitration_id,
                                 is_extended_id=frame.is_extended_id, data=frame.data,
                                 is_rx=frame.is_rx, channel=self._channel, is_fd=False)
@@ -79,8 +79,16 @@ class CaptureWriter:
                 self._writer.file.flush()
             self.frames_written += 1
 
+    def _time(self, frame: Frame) -> float:
+        """A frame's capture time: the interface's own stamp of a received frame (kernel or
+        hardware, Frame.stamp) where it gave one, else the bus clock on the Unix clock."""
+        stamp = frame.stamp
+        if frame.is_rx and stamp is not None:
+            return stamp
+        return frame.t + self._offset
+
     def _write_log(self, frame: Frame, is_rx: bool) -> None:
-        t = frame.t + self._offset
+        t = self._time(frame._replace(is_rx=is_rx))
         ident = (f"{frame.arbitration_id:08X}" if frame.is_extended_id
                  else f"{frame.arbitration_id:03X}")
         with self._lock:

@@ -287,7 +287,10 @@ class Frame(NamedTuple):
     was read (s, by the kernel's or the bus's arrival timestamp; 0.0 where unknown) — a
     stalled reader finds its queue that old. (Linux switches its receive timestamps on a
     moment after the first socket asks for them; a frame that arrives before then is stamped
-    as it is read: its age is 0, as without timestamps.)"""
+    as it is read: its age is 0, as without timestamps.) ``stamp``: the interface's own
+    timestamp of a received frame on the Unix clock (the kernel's receive time on socketcan
+    and udp_multicast; an adapter's hardware clock, anchored to the Unix clock at its first
+    frame), None where the interface gives none: captures write it."""
 
     t: float
     arbitration_id: int
@@ -295,3 +298,4 @@ class Frame(NamedTuple):
     is_extended_id: bool = False
     is_rx: bool = True
     age: float = 0.0
+    stamp: float | None = None
