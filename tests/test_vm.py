@@ -487,6 +487,56 @@ def test_broken_socketcan_shell_fails_the_behaviour_suite(mutant, monkeypatch):
             b.close()
 
 
+@pytest.mark.socketcan
+def test_a_full_send_queue_on_vcan_is_counted_not_fatal():
+    """A rate-limited queue (tbf, 20 kbit/s) on vcan1: a burst fills it and the kernel refuses
+    frames with ENOBUFS. The bus counts each (send_queue_full, in send_errors), returns NaN
+    for it, does not take the link for down, and sends again once the queue has drained."""
+    import shutil as _sh
+
+    from hil.testing import wait_for
+    from hil.transport.can.bus import open_bus
+    from hil.transport.can.config import BusConfig, socketcan_available
+
+    ok, reason = socketcan_available("vcan1")
+    tc = _sh.which("tc")
+    if not ok or tc is None:
+        pytest.skip(f"needs vcan1 and tc: {reason if not ok else 'no tc'}")
+    qdisc = [tc, "qdisc", "add", "dev", "vcan1", "root", "tbf", "rate", "20kbit",
+             "burst", "200", "limit", "400"]
+    r = subprocess.run(qdisc, capture_output=True, text=True, timeout=60)
+    if r.returncode != 0:
+        pytest.skip(f"no tbf queue on vcan1 here: {r.stderr.strip()}")
+    try:
+        with open_bus(BusConfig(interface="socketcan", channel="vcan1", pace=False)) as tx, \
+                open_bus(BusConfig(interface="socketcan", channel="vcan1", pace=False)) as rx:
+            sent = [tx.send(0x100, bytes([i % 256]) * 8) for i in range(200)]
+            refused = sum(math.isnan(t) for t in sent)
+            st = tx.stats()
+            assert refused > 0 and st["send_queue_full"] == refused == st["send_errors"]
+            assert not tx.link_down and st["link_downs"] == 0
+            # drained (20 kbit/s: a few tenths of a second), it sends again
+            last = [None]
+
+            def sends_again():
+                t = tx.send(0x1AB, b"\x01\x02")
+                return not math.isnan(t)
+
+            wait_for(sends_again, 30.0, "the queue drained: a send goes out")
+
+            def heard():
+                f = rx.recv(0.1)
+                if f is not None and f.arbitration_id == 0x1AB:
+                    last[0] = f
+                return last[0] is not None
+
+            wait_for(heard, 30.0, "the frame sent after the burst on the other socket")
+            assert last[0].data == b"\x01\x02"
+    finally:
+        subprocess.run([tc, "qdisc", "del", "dev", "vcan1", "root"], capture_output=True,
+                       timeout=60)
+
+
 def _node_process(name: str, scenario: str, run_dir: str) -> None:
     """A forked child: the rig node ``name`` exactly as ``hil node NAME SCENARIO --run-dir``."""
     from hil.rig.devices import run_devices

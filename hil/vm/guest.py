@@ -70,7 +70,9 @@ __all__ = [
 
 # What the guest needs that Debian's kernel builds as modules; dependencies are resolved from
 # each module's .modinfo (the .deb ships no modules.dep).
-MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can_raw", "can_bcm", "vcan")
+# sch_tbf: a rate-limiting queue on a vcan, so a test can fill a CAN send queue (ENOBUFS)
+MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can_raw", "can_bcm", "vcan",
+           "sch_tbf")
 # busybox applets the init script uses (symlinks in the initramfs).
 APPLETS = ("sh", "mount", "umount", "mkdir", "insmod", "ip", "chroot", "poweroff", "sync",
            "cat", "cut", "sed", "sleep", "ls")
@@ -543,6 +545,16 @@ def _image(cache: Path, kdir: Path, download: bool) -> VmImage:
                    modules=tuple(manifest["modules"]), prepare_s=float(manifest["prepare_s"]))
 
 
+def _has_modules(kdir: Path) -> bool:
+    """A prepared kernel that has every module of MODULES (an older cache is extracted
+    anew when MODULES grows)."""
+    try:
+        have = {_norm(m) for m in json.loads((kdir / "manifest.json").read_text())["modules"]}
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return {_norm(m) for m in MODULES} <= have
+
+
 def _release_of(package: str) -> str:
     return package[len("linux-image-"):]
 
@@ -557,7 +569,7 @@ def prepare(cfg: VmConfig | None = None, *, force: bool = False) -> VmImage:
         pkg = cfg.kernel_package or kernel_package_from_apt(
             _tool(["apt-cache", "depends", KERNEL_META], TOOL_TIMEOUT))
         kdir = cache / _release_of(pkg)
-        if force or not (kdir / "manifest.json").exists():
+        if force or not _has_modules(kdir):
             deb = _get_deb(cache / "debs", pkg, download=True)
             _extract_kernel(deb, kdir)
         return _image(cache, kdir, download=True)
