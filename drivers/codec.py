@@ -75,6 +75,9 @@ COUNTER_MODULO = 16
 FIN_ROLES = ("upper_rudder", "lower_rudder", "port_stern_plane", "starboard_stern_plane")
 # Bits of Driver_Heartbeat.Limited_Channels.
 CHANNEL_BITS = {"ESC": 1, "FIN1": 2, "FIN2": 4, "FIN3": 8, "FIN4": 16}
+# s without a frame of an id after which its rolling counter starts afresh (FrameDecoder)
+COUNTER_HORIZON = 0.5
+
 DECODER_COUNTERS = (
     "unknown_id",
     "bad_dlc",
@@ -82,6 +85,7 @@ DECODER_COUNTERS = (
     "bad_counter",
     "counter_gap",
     "counter_clash",
+    "counter_resync",
     "accepted",
 )
 
@@ -578,12 +582,21 @@ class FrameDecoder:
     consumer's job).
     """
 
-    def __init__(self, db: Database | None = None) -> None:
+    def __init__(self, db: Database | None = None,
+                 counter_horizon: float = COUNTER_HORIZON) -> None:
+        """``counter_horizon`` (s): after this long without any frame of an id (a valid
+        checksum, accepted or not), its counter starts afresh (counted as
+        ``counter_resync``): a 4-bit counter tells a repeat from a gap only within 15 frames,
+        and an outage of 16 k frames ends on the value it began with (at 50 Hz: 1 in 16
+        outages longer than 0.3 s). A sender whose counter froze is not silent: still a
+        repeat."""
         self._db = db if db is not None else load_database()
         layouts = _layouts(self._db)
         self._by_id: dict[int, _Layout] = {lay.frame_id: lay for lay in layouts.values()}
         self._last_counter: dict[int, int] = {}
         self._last_data: dict[int, bytes] = {}
+        self._last_t: dict[int, float] = {}
+        self.counter_horizon = float(counter_horizon)
         self.clashed = False  # the last frame decoded was a repeat with other bytes
         self.counters: dict[str, int] = dict.fromkeys(DECODER_COUNTERS, 0)
 
@@ -596,9 +609,11 @@ class FrameDecoder:
         if arbitration_id is None:
             self._last_counter.clear()
             self._last_data.clear()
+            self._last_t.clear()
         else:
             self._last_counter.pop(arbitration_id, None)
             self._last_data.pop(arbitration_id, None)
+            self._last_t.pop(arbitration_id, None)
 
     def decode(
         self, arbitration_id: int, data: bytes, t: float, is_extended_id: bool = False
@@ -624,7 +639,14 @@ class FrameDecoder:
             c["bad_checksum"] += 1
             return None
         counter = data[6] >> 4
-        last = self._last_counter.get(layout.frame_id)
+        fid = layout.frame_id
+        last = self._last_counter.get(fid)
+        seen = self._last_t.get(fid)
+        self._last_t[fid] = t  # every frame of the id that passed its checksum: a frozen
+        # counter keeps its sender from going silent, so it stays rejected
+        if last is not None and seen is not None and t - seen > self.counter_horizon:
+            c["counter_resync"] += 1  # silent for longer than the counter can tell
+            last = None
         if last is not None:
             if counter == last:
                 c["bad_counter"] += 1

@@ -45,7 +45,7 @@ def test_any_interface_of_python_cans_registry_is_accepted_by_name():
     with pytest.raises(BusConfigError, match="udp_multicast takes no options"):
         BusConfig(options={"hop_limit": 5})  # the built-ins keep their checks
     with pytest.raises(BusConfigError, match="ff01::/16"):
-        BusConfig(interface="udp_multicast", channel="ff05::1")
+        BusConfig(interface="udp_multicast", channel="fe80::1")
     with pytest.raises(BusConfigError, match="channel must be a name or a number"):
         BusConfig(interface="pcan", channel=[1])
 

@@ -945,3 +945,21 @@ def test_dbc_signals_of_other_frames_is_none() -> None:
     assert dec.dbc_signals(0x7FF, bytes(8)) is None  # not in the DBC
     assert dec.dbc_signals(esc, bytes(8), is_extended_id=True) is None  # DroneCAN / VESC
     assert dec.dbc_signals(esc, bytes(7)) is None  # wrong length
+
+
+def test_a_counter_starts_afresh_after_a_silence_but_a_frozen_one_stays_a_repeat():
+    """A 4-bit counter cannot tell 16 lost frames from a repeat: after COUNTER_HORIZON
+    without any frame of the id, the next one starts a fresh sequence; a sender whose
+    counter froze keeps sending, so it is never silent and stays rejected."""
+    from drivers.codec import COUNTER_HORIZON
+
+    enc, dec = FrameEncoder(), FrameDecoder()
+    frames = [enc.encode_esc_status(100.0, 1.0, 24.0, 20.0) for _ in range(17)]
+    assert frames[0][1][6] >> 4 == frames[16][1][6] >> 4  # 16 frames on: the same counter
+    assert dec.decode(*frames[0], 0.0) is not None
+    assert dec.decode(*frames[16], COUNTER_HORIZON + 0.3) is not None  # after an outage
+    assert dec.counters["counter_resync"] == 1 and dec.counters["bad_counter"] == 0
+    frozen = frames[16]
+    for i in range(1, 51):  # the same frame at 50 Hz for a second: a frozen counter
+        assert dec.decode(*frozen, COUNTER_HORIZON + 0.3 + 0.02 * i) is None
+    assert dec.counters["bad_counter"] == 50 and dec.counters["counter_resync"] == 1

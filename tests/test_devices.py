@@ -367,9 +367,11 @@ def test_fault_bus_silence_neither_accepts_nor_replies():
     frames = run(bank, enc, 2.01, 2.3, angle=0.1)
     fin1 = signals(frames, "FIN1_Status")
     assert fin1 and not fin1[-1][1]["Fault_Watchdog"]
-    # 16 frames went unheard: the first one after the silence repeats the 4-bit counter of
-    # the last one accepted, so it is rejected as a repeat; the next ones are accepted
-    assert bank.counters["rx.bad_counter"] == 1
+    # 16 frames went unheard, so the first one after the silence repeats the 4-bit counter
+    # of the last one accepted: after 1.5 s without a frame of its id (> the decoder's
+    # counter horizon) its counter starts afresh instead of being taken for a repeat
+    assert bank.counters["rx.bad_counter"] == 0
+    assert bank.counters["rx.counter_resync"] == 1
     assert bank.snapshot().fins[0].setpoint == pytest.approx(0.1, abs=RAD_RES)
 
 

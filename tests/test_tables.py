@@ -20,8 +20,10 @@ from hil.transport.can.bus import BACKENDS, Backend, open_bus
 from hil.transport.can.config import INTERFACES, BusConfig
 
 
-def test_every_configurable_interface_has_a_backend():
-    assert set(BACKENDS) == set(INTERFACES)
+def test_the_rig_sets_up_two_interfaces_itself_and_python_can_the_others():
+    # udp_multicast (its group and hop-limit checks, its own send socket) and socketcan (its
+    # receive buffer, its availability check); virtual is opened like pcan or slcan
+    assert set(BACKENDS) == {"udp_multicast", "socketcan"} < set(INTERFACES)
 
 
 def test_the_backend_table_opens_the_named_interface():

@@ -179,11 +179,27 @@ def test_a_client_that_stops_reading_is_counted_and_slows_nothing(bridge):
     print(f"callback p50 {took[len(took) // 2] * 1e6:.0f} us, p99 "
           f"{took[int(len(took) * 0.99)] * 1e6:.0f} us, max {took[-1] * 1e3:.1f} ms")
     # a hand-over, whatever the stalled client does: no wait beyond a thread switch (GIL)
-    assert took[int(len(took) * 0.99)] < 0.005 and took[-1] < 0.5
+    # (a bound far above a hand-over, far below a wait on the stalled client: the speed
+    # itself is the benchmark's, docs/benchmarks.md)
+    assert took[int(len(took) * 0.99)] < 0.05 and took[-1] < 0.5
     assert bridge.counters.get("drop.queue", 0) == 0
     diag = bridge.diag_message()
     assert diag["counters"]["clients.outbox_full"] >= 1
     assert diag["counters"]["rx.plant/nav"] == k
+
+
+def test_a_can_link_event_is_a_log_line(bridge):
+    """driver/bus and devices/bus events (a CAN link down, back up) become /log lines."""
+    seen: list = []
+    bridge._event = lambda name, level, text, force=False: seen.append((name, level, text))
+    for state, down_s in (("down", 0.0), ("up", 2.03)):
+        msg = {"t": 5.0, "state": state, "reason": "ENETDOWN: Network is down",
+               "down_s": down_s, "interface": "socketcan", "channel": "vcan0",
+               "t_unix": time.time()}
+        bridge._on_sample(_Sample("hil/auv1/driver/bus", encode("bus_event", msg)))
+    wait_for(lambda: len(seen) >= 2, 20.0, "two /log lines")
+    assert seen[0][:2] == ("driver", "error") and "vcan0 down (ENETDOWN" in seen[0][2]
+    assert seen[1][:2] == ("driver", "info") and "back up after 2.03 s" in seen[1][2]
 
 
 def test_malformed_client_messages_get_answers_never_a_crash(bridge):

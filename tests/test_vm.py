@@ -760,10 +760,15 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     assert c["watchdog.trips"] >= 1 and c["frames.neutral"] > 0
     assert c["rx.bad_checksum"] == 0 and c["rx.accepted"] > 0
     cap = read_capture(tmp_path / "can.log")
+    off0 = time.time() - time.monotonic()
     cap_dec = FrameDecoder()
     bad = [(i, x) for i, x in enumerate(cap)
            if cap_dec.decode(x.arbitration_id, x.data, x.t) is None]
-    assert not bad, (bad[:5], len(cap), dict(cap_dec.counters))
+    twins = [(i, round(x.t - prev.t, 6), x.data.hex(), round(x.t - off0, 3))
+             for i, x in bad for prev in [next((p for p in reversed(cap[:i])
+                                                if p.arbitration_id == x.arbitration_id), x)]]
+    assert not bad, (twins[:5], len(cap), dict(cap_dec.counters),
+                     {k: round(v - off0, 3) for k, v in marks.items()})
     sent = [(x.arbitration_id, x.data) for x in cap if not x.is_rx]
     heard = [(fr.arbitration_id, fr.data) for _, fr in frames
              if fr.arbitration_id in driver_ids]

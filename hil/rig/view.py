@@ -618,6 +618,15 @@ class ViewBridge:
                     f"fault injected at t = {msg['t']:.2f} s: {msg['kind']} "
                     f"{msg.get('node') or ''} {msg['detail']}".strip())
 
+    def _on_bus(self, node: str, msg: dict[str, Any], now: float) -> None:
+        where = f"{msg['interface']} {msg['channel']}"
+        if msg["state"] == "down":
+            self._event(node, "error", f"{node}: CAN link {where} down ({msg['reason']}); "
+                        "its watchdogs take over, the bus reopens itself", force=True)
+        else:
+            self._event(node, "info", f"{node}: CAN link {where} back up after "
+                        f"{msg['down_s']:.2f} s", force=True)
+
     def _handle_alive(self, name: str, up: bool) -> None:
         if name not in NODES:
             return

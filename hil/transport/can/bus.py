@@ -2,7 +2,9 @@
 
 ``open_bus(BusConfig(...))`` gives a :class:`CanBus` over one of
 
-- ``virtual``: python-can's in-process bus (unit tests);
+- any interface of python-can's registry by name (``pcan``, ``kvaser``, ``slcan``,
+  ``gs_usb``, ``socketcand``, ... and ``virtual``, python-can's in-process bus for unit
+  tests), opened by python-can with ``[rig.can.options]`` as its keyword arguments;
 - ``udp_multicast``: python-can's UDP multicast bus, the rig's cross-process bus on this host.
   Only an **interface-local IPv6 group** (``ff01::/16``) is accepted and the hop limit is
   always 0, so frames never leave the host (docs/environment.md). Two deviations from plain
@@ -470,12 +472,6 @@ class CanBus:
             raise BusClosedError(f"recv on a closed bus ({self._cfg.interface} "
                                  f"{self._cfg.channel})")
         t_call = time.monotonic()
-        if self._down_since is not None:
-            # the link is down: the back-end may answer at once with nothing (a closed
-            # connection reads empty) or be replaced under this call; read at a bounded pace
-            pause = 0.05 if timeout is None else min(timeout, 0.05)
-            self._sleep(pause)
-            timeout = None if timeout is None else max(0.0, timeout - pause)
         be = self._backend
         try:
             got = be.recv(timeout)
@@ -487,13 +483,14 @@ class CanBus:
             # (python-can's CanOperationError): counted, never raised into the node's loop,
             # which reads on; a receive that keeps failing waits out its timeout rather than
             # spin (the bus is quiet until it comes back)
-            link = _errno(e) in LINK_ERRNOS
+            code = _errno(e)
+            link = code in LINK_ERRNOS
             with self._lock:
                 self._n["recv_errors"] += 1
                 if link:
                     self._n["link_errors"] += 1
             if link:
-                self._link_lost(self._clock(), _reason(e))
+                self._link_lost(self._clock(), _reason(e), self._needs_reopen(code))
             if timeout is not None:
                 left = timeout - (time.monotonic() - t_call)
                 if left > 0:
@@ -508,12 +505,20 @@ class CanBus:
             if self._empty_streak >= EMPTY_AFTER and self._down_since is None:
                 self._link_lost(self._clock(), "the interface returns nothing at once, "
                                                f"{EMPTY_AFTER} times in a row (connection lost)")
+            if early and self._down_since is not None:
+                # down, and the back-end answers at once with nothing (a closed connection
+                # reads empty): wait out the timeout rather than spin (at most 50 ms)
+                assert timeout is not None
+                self._sleep(min(0.05, max(0.0, timeout - (time.monotonic() - t_call))))
             return None
         self._empty_streak = 0
         t = self._clock()
-        if self._down_since is not None:  # a frame came in: the link is back
-            self._link_ok(t)
         arbitration_id, data, ext, age = got
+        down = self._down_since
+        if down is not None and t - age > down:
+            # a frame that arrived after the link went down (by its receive timestamp, where
+            # the interface gives one): the link is back. One queued before is not.
+            self._link_ok(t)
         try:
             bits = frame_bits(arbitration_id, data, ext)
         except (ValueError, TypeError):
@@ -533,8 +538,9 @@ class CanBus:
         """The link is down: the interface reported it (ENETDOWN, ENODEV) or sends keep
         failing. Sends go on failing (counted, NaN); a thread of the bus reopens it every
         REOPEN_PERIOD (an adapter unplugged, a remote daemon gone: opening may take its
-        time, never on the sending thread); the first send that goes out, or frame that
-        comes in, brings it up."""
+        time, never on the sending thread; not a kernel CAN socket whose interface is only
+        down, see ``_needs_reopen``); the first send that goes out, or frame that comes in,
+        brings it up."""
         return self._down_since is not None
 
     def _send_failed(self, now: float, e: BaseException) -> None:
@@ -549,9 +555,16 @@ class CanBus:
             self._fail_streak += 1
             streak = self._fail_streak
         if code in LINK_ERRNOS or streak >= DOWN_AFTER:
-            self._link_lost(now, _reason(e))
+            self._link_lost(now, _reason(e), self._needs_reopen(code))
 
-    def _link_lost(self, now: float, reason: str) -> None:
+    def _needs_reopen(self, code: int | None) -> bool:
+        """A kernel CAN socket outlives its interface going down (ENETDOWN) and works again
+        when it comes back: reopening it then would only open a second socket that hears the
+        same frames (read twice across the swap). Every other loss — the interface gone
+        (ENODEV), an adapter's handle, a closed connection — needs a fresh back-end."""
+        return not (code == errno.ENETDOWN and self._cfg.interface == "socketcan")
+
+    def _link_lost(self, now: float, reason: str, reopen: bool = True) -> None:
         with self._lock:
             if self._down_since is not None:
                 return
@@ -559,7 +572,7 @@ class CanBus:
             self._down_reason = reason
             self._n["link_downs"] += 1
             self._up.clear()
-            if self._opener is not None and not self._closed and (
+            if reopen and self._opener is not None and not self._closed and (
                     self._reopener is None or not self._reopener.is_alive()):
                 self._reopener = threading.Thread(target=self._reopen_until_up, daemon=True,
                                                   name="can-reopen")
@@ -676,12 +689,6 @@ def _open_udp_multicast(cfg: BusConfig, can: Any) -> Backend:
     return _UdpBackend(cfg)
 
 
-def _open_virtual(cfg: BusConfig, can: Any) -> Backend:
-    return _PythonCanBackend(can.Bus(interface="virtual", channel=cfg.channel,
-                                     receive_own_messages=cfg.receive_own_messages),
-                             wall_stamps=True)
-
-
 def _open_socketcan(cfg: BusConfig, can: Any) -> Backend:
     ok, reason = socketcan_available(cfg.channel)
     if not ok:
@@ -717,11 +724,11 @@ def _open_python_can(cfg: BusConfig, can: Any) -> Backend:
                              kernel_errors=cfg.interface in _KERNEL_ERRORS)
 
 
-# interface name (``[rig.can] interface``, config.INTERFACES) -> back-end factory; every
-# other name of python-can's registry goes to _open_python_can
+# the interfaces the rig sets up itself -> back-end factory; every other name (``virtual``
+# included: its checks are BusConfig's, its bus python-can's own) goes to _open_python_can,
+# the path of pcan, kvaser, slcan, ...
 BACKENDS: dict[str, Callable[[BusConfig, Any], Backend]] = {
     "udp_multicast": _open_udp_multicast,
-    "virtual": _open_virtual,
     "socketcan": _open_socketcan,
 }
 
