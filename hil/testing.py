@@ -2,7 +2,7 @@
 
 Ports come from :func:`reserve_ports`: a block of consecutive ports *below* the kernel's
 ephemeral range (``/proc/sys/net/ipv4/ip_local_port_range``), so no connecting socket of any
-process can be handed one of them, held by an advisory lock file for the life of the process
+process can be handed one of them, held by an advisory lock file per port for the life of the process
 that reserved it, so two test runs on one host never share a block, and checked free by
 binding each port (TCP on 127.0.0.1, UDP on ``::``) before it is handed over. What remains is
 a process that explicitly binds one of those ports itself; the check catches one that already
@@ -61,18 +61,32 @@ def reserve_ports(n: int = 1, tries: int = 500) -> int:
     LOCK_DIR.mkdir(parents=True, exist_ok=True)
     rng = random.Random(os.getpid() ^ id(_HELD))
     for _ in range(tries):
-        base = rng.randrange(LOWEST, top) // n * n  # blocks of n never overlap each other
-        lock = open(LOCK_DIR / f"{n}-{base}.lock", "w")
+        base = rng.randrange(LOWEST, top)
+        locks = _lock_ports(range(base, base + n))  # every port its own lock: blocks of
+        if locks is None:  # any sizes, in any process, never share a port
+            continue
+        if all(_bindable(base + i) for i in range(n)):
+            _HELD.extend(locks)  # held until this process exits
+            return base
+        for lock in locks:
+            lock.close()
+    raise RuntimeError(f"no free block of {n} ports found in {tries} tries")
+
+
+def _lock_ports(ports: range) -> list[IO[str]] | None:
+    """An advisory lock on each port (all of them, or none and None)."""
+    held: list[IO[str]] = []
+    for port in ports:
+        lock = open(LOCK_DIR / f"port-{port}.lock", "w")
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
             lock.close()
-            continue
-        if all(_bindable(base + i) for i in range(n)):
-            _HELD.append(lock)  # held until this process exits
-            return base
-        lock.close()
-    raise RuntimeError(f"no free block of {n} ports found in {tries} tries")
+            for h in held:
+                h.close()
+            return None
+        held.append(lock)
+    return held
 
 
 def free_tcp_base(n: int = 4) -> int:

@@ -485,7 +485,7 @@ def test_cli_decode_capture(tmp_path, capsys):
     assert "Driver_Heartbeat State=1 (active) Limit_Flags=3 Limited_Channels=5" in out
     assert "ESC_Command REJECT bad_checksum" in out and "REJECT unknown_id" in out
     assert "13 frames: unknown_id 1, bad_dlc 0, bad_checksum 1, bad_counter 0, " \
-           "counter_gap 0, counter_clash 0, accepted 11" in out
+           "counter_gap 0, counter_clash 0, counter_resync 0, accepted 11" in out
     assert re.search(r"100\s+ESC_Command\s+2\s+1\s+bad_checksum 1", out)
     assert hil_main(["can", "decode", "--summary", str(path)]) == 0
     assert "ESC_Command RPM_Setpoint" not in capsys.readouterr().out
@@ -503,7 +503,7 @@ def test_cli_decode_names_a_counter_clash(tmp_path, capsys):
     assert hil_main(["can", "decode", str(path)]) == 0
     out = capsys.readouterr().out
     assert "ESC_Status REJECT bad_counter (counter clash: other bytes, a second sender)" in out
-    assert "bad_counter 1, counter_gap 0, counter_clash 1, accepted 2" in out
+    assert "bad_counter 1, counter_gap 0, counter_clash 1, counter_resync 0, accepted 2" in out
     assert re.search(r"200\s+ESC_Status\s+3\s+2\s+bad_counter 1 \(of them clashes 1\)", out)
 
 

@@ -106,8 +106,9 @@ def test_reserved_ports_lie_below_the_ephemeral_range_and_never_overlap():
 
     blocks = [reserve_ports(4) for _ in range(20)]
     ports = [b + i for b in blocks for i in range(4)]
-    assert len(set(ports)) == len(ports)  # no port handed out twice in this process
-    assert all(20000 <= p < _ephemeral_low() for p in ports)
+    singles = [reserve_ports(1) for _ in range(30)]  # blocks of other sizes: no port shared
+    assert len(set(ports + singles)) == len(ports) + len(singles)
+    assert all(20000 <= p < _ephemeral_low() for p in ports + singles)
 
 
 @pytest.mark.slow  # starts a process
@@ -120,16 +121,16 @@ def test_a_block_locked_by_another_process_is_not_handed_out(tmp_path, monkeypat
 
     monkeypatch.setattr(t, "LOCK_DIR", tmp_path)
     monkeypatch.setattr(t, "_ephemeral_low", lambda: 20010)  # room for two blocks of 4 only
-    holder = subprocess.Popen(
-        [sys.executable, "-c", "import fcntl, sys; f = open(sys.argv[1], 'w'); "
-         "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); sys.stdin.read()",
-         str(tmp_path / "4-20000.lock")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-        text=True)
+    holder = subprocess.Popen(  # the other run holds ports 20000..20003
+        [sys.executable, "-c", "import fcntl, sys; fs = [open(p, 'w') for p in sys.argv[1:]]; "
+         "[fcntl.flock(f, fcntl.LOCK_EX) for f in fs]; print('held', flush=True); "
+         "sys.stdin.read()", *(str(tmp_path / f"port-{p}.lock") for p in range(20000, 20004))],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        assert holder.stdout.readline().strip() == "held"  # the event: the lock is taken
-        assert {t.reserve_ports(4, tries=50)} == {20004}
+        assert holder.stdout.readline().strip() == "held"  # the event: the locks are taken
+        assert t.reserve_ports(4, tries=200) in (20004, 20005)  # the only blocks left
         with pytest.raises(RuntimeError, match="no free block"):
-            t.reserve_ports(4, tries=50)  # 20004 is ours now, 20000 the other process's
+            t.reserve_ports(4, tries=50)  # one of them is ours now, 20000.. the other's
     finally:
         holder.stdin.close()
         holder.wait(timeout=10)

@@ -805,9 +805,12 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
         told = [(m["state"], round(m["t_unix"] - off - went_down, 3),
                  round(m["down_s"], 3), m["reason"][:70]) for m in ev]
         assert [m["state"] for m in ev] == ["down", "up"], (who, told, flips)
-        # from the moment the kernel took the link down, and brought it back
-        assert -0.01 <= ev[0]["t_unix"] - (went_down + off) <= 0.5, (who, told, flips)
-        assert -0.01 <= ev[1]["t_unix"] - (came_up + off) <= 1.0, (who, told, flips)
+        # within 0.5 s of the moment the kernel took the link down, within 1 s of it coming
+        # back (IFF_UP as the watcher saw it, a few ms late at worst in the emulated guest),
+        # and never before ip was asked to do either
+        assert marks["down_asked"] <= ev[0]["t_unix"] - off <= went_down + 0.5, (who, told,
+                                                                                 flips)
+        assert marks["up_asked"] <= ev[1]["t_unix"] - off <= came_up + 1.0, (who, told, flips)
         assert "ENETDOWN" in ev[0]["reason"] and ev[1]["down_s"] >= 1.5
     # the error frames, by kind
     assert drv["bus"]["error_frames.bus_off"] == 1, drv["bus"]
