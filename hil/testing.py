@@ -2,8 +2,8 @@
 
 Ports come from :func:`reserve_ports`: a block of consecutive ports *below* the kernel's
 ephemeral range (``/proc/sys/net/ipv4/ip_local_port_range``), so no connecting socket of any
-process can be handed one of them, held by an advisory lock file per port for the life of the process
-that reserved it, so two test runs on one host never share a block, and checked free by
+process can be handed one of them, held by an advisory lock file per port for the life of the
+process that reserved it, so two test runs on one host never share a port, and checked free by
 binding each port (TCP on 127.0.0.1, UDP on ``::``) before it is handed over. What remains is
 a process that explicitly binds one of those ports itself; the check catches one that already
 has.
