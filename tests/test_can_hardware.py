@@ -481,6 +481,13 @@ def test_a_wall_run_flies_through_its_remote_bus_going_down_for_two_seconds(tmp_
     assert res.summary["failed_nodes"] == []
     drv = res.summary["node_stats"]["driver"]
     assert drv["bus.reopens"] >= 1 and drv["bus.link_down"] == 0.0
+    # the launcher's own reader of the bus (it only receives: the daemon's closed connection
+    # reads empty, python-can spins on it) is taken for down too, reopens, and records on
+    from hil.rig.recorder import read_mcap
+
+    after = [t for topic, t, _ in read_mcap(tmp_path / "run" / "run.mcap")
+             if topic == "/can" and t / 1e9 > t_up + 1.0]
+    assert len(after) > 200, len(after)
 
 
 # --------------------------------------------------------------------------- timestamps

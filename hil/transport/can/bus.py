@@ -191,7 +191,7 @@ LINK_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
 QUEUE_FULL_ERRNOS = frozenset({errno.ENOBUFS})  # the send queue is full: this frame is lost
 DOWN_AFTER = 3  # sends failing in a row (not for a full queue) mark the link down
 REOPEN_PERIOD = 0.25  # s: while the link is down, the bus is reopened this often
-EMPTY_AFTER = 50  # receives answered "nothing" at once in a row: the link is lost
+EMPTY_AFTER = 20  # receives answered "nothing" at once (or spinning) in a row: link lost
 
 # the classes of a kernel error frame (linux/can/error.h, CAN_ERR_* in the id): counted by kind
 ERROR_CLASSES = (("tx_timeout", 0x001), ("lost_arbitration", 0x002), ("controller", 0x004),
@@ -407,6 +407,7 @@ class CanBus:
         self._down_reason = ""
         self._fail_streak = 0
         self._empty_streak = 0  # receives that returned nothing long before their timeout
+        self._spun: Backend | None = None  # a back-end whose reads spin on nothing
         self._up = threading.Event()  # set while the link is up (the reopener waits on it)
         self._up.set()
         self._reopener: threading.Thread | None = None
@@ -473,6 +474,13 @@ class CanBus:
                                  f"{self._cfg.channel})")
         t_call = time.monotonic()
         be = self._backend
+        if be is self._spun and self._down_since is not None:
+            # down, and this back-end spins when read (below): wait for the reopener to
+            # replace it rather than burn a core reading nothing
+            pause = 0.05 if timeout is None else min(timeout, 0.05)
+            self._sleep(pause)
+            return None
+        cpu0 = time.thread_time()
         try:
             got = be.recv(timeout)
         except Exception as e:
@@ -497,10 +505,16 @@ class CanBus:
                     self._sleep(min(left, 0.05))
             return None
         if got is None:
-            # a back-end that answers "nothing" at once, again and again, has lost its link
-            # without saying so (a socketcand connection the daemon closed reads empty): down
-            early = timeout is not None and timeout > 0 and \
-                time.monotonic() - t_call < 0.5 * timeout
+            # a back-end that answers "nothing" at once, again and again, or that burns its
+            # whole timeout on this thread's CPU to read nothing (python-can loops over a
+            # socketcand connection the daemon closed: it reads empty at once), has lost its
+            # link without saying so: down
+            took = time.monotonic() - t_call
+            early = timeout is not None and timeout > 0 and took < 0.5 * timeout
+            spun = took > 0.01 and time.thread_time() - cpu0 > 0.8 * took
+            if spun:
+                self._spun = be
+            early = early or spun
             self._empty_streak = self._empty_streak + 1 if early else 0
             if self._empty_streak >= EMPTY_AFTER and self._down_since is None:
                 self._link_lost(self._clock(), "the interface returns nothing at once, "
