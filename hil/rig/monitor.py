@@ -26,7 +26,7 @@ from collections import deque
 from typing import Any, Mapping
 
 from hil.transport.messages import TopicDecoder, json_safe
-from hil.transport.session import connect_only, endpoints_text
+from hil.transport.session import connect_only, endpoints_text, undeclare_all
 from hil.transport.topics import NODES, TOPICS, alive_key
 
 PROBLEM_WORDS = ("drop", "error", "reject", "timeout")
@@ -100,12 +100,7 @@ class Monitor:
             self._at_start.update(n for n, up in self._alive.items() if up)
 
     def close(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
-        self._subs = []
+        undeclare_all(self._subs)
 
     # -- callbacks -------------------------------------------------------------------------
     def _on_alive(self, sample: Any) -> None:

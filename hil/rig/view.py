@@ -61,6 +61,7 @@ from hil.rig.recorder import CAN_SCHEMA, CAN_TOPIC, CanRecords, message_schema, 
 from hil.rig.supervisor import HANG_PERIODS, HANG_RULES
 from hil.transport.auth import REPLAY_WINDOW, ReplayGuard, Signer
 from hil.transport.messages import TopicDecoder, json_safe
+from hil.transport.session import undeclare_all
 from hil.transport.topics import NODES, TOPICS, alive_key
 
 __all__ = ["ViewBridge", "ViewError", "CHANNELS", "DEFAULT_PORT", "QUEUE_MAX", "BACKLOG",
@@ -339,12 +340,7 @@ class ViewBridge:
                 self._outbox_handler = None
 
     def _close_sessions(self) -> None:
-        for s in self._subs:
-            try:
-                s.undeclare()
-            except Exception:
-                pass
-        self._subs = []
+        undeclare_all(self._subs)
         for c in (self.params, self.node):
             if c is not None:
                 try:

@@ -18,7 +18,8 @@ from typing import Any, Iterable, Mapping
 
 from hil.options import OptionError, parse_assignments
 
-__all__ = ["ZenohConfigError", "make_config", "open_session", "node_endpoints", "LEASE_MS"]
+__all__ = ["ZenohConfigError", "make_config", "open_session", "node_endpoints", "LEASE_MS",
+           "undeclare_all"]
 
 LEASE_MS = 1000
 # a node that comes back (a restart) is linked again within a quarter second
@@ -122,3 +123,14 @@ def endpoints_text(rig: Any) -> str:
     if rig.zenoh_config:
         text += f" (and zenoh config {rig.zenoh_config})"
     return text
+
+
+def undeclare_all(subscribers: list[Any]) -> None:
+    """Undeclare every subscriber of ``subscribers`` (a closing session's may already be
+    gone: never raises) and empty the list."""
+    for s in subscribers:
+        try:
+            s.undeclare()
+        except Exception:
+            pass
+    subscribers.clear()
