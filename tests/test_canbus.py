@@ -328,7 +328,9 @@ def test_load_meter_window():
 
 
 @pytest.mark.parametrize("channel", [
-    "239.1.2.3", "224.0.0.1", "ff15::1", "ff02::1", "ff05::1", "ff0e::1", "ff11::1",
+    # IPv4 (the IPv4 branch), IPv6 outside ff01::/16 (unicast, link-local, documentation),
+    # host names, the reserved interface-local groups, a zone index, nothing
+    "127.0.0.1", "10.1.2.3", "2001:db8::1", "fd00::7079", "fec0::1",
     "localhost", "can.example.org", "::1", "fe80::1", "ff01::1", "ff01::7079:1%lo", "",
 ])
 def test_udp_channel_must_be_interface_local_ipv6(channel):
