@@ -35,6 +35,11 @@ def machine() -> str:
             f"{platform.python_version()}, numpy {npv}, {platform.system()} {platform.release()}")
 
 
+def load_average() -> str:
+    """The 1/5/15-minute load average, as the benchmarks print it (``0.52/1.52/1.79``)."""
+    return "/".join(f"{x:.2f}" for x in os.getloadavg())
+
+
 def pct(xs, q: float) -> float:
     """The q-quantile of ``xs`` (NaN when empty): the rig's one percentile,
     :func:`hil.stats.percentile` (linear between the closest ranks)."""

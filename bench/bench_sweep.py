@@ -24,13 +24,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import load_average as _load  # noqa: E402
 from _report import write_section  # noqa: E402
 
 from hil.sim.sweep import SweepSpec, execute, parse_grid  # noqa: E402
-
-
-def _load() -> str:
-    return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 class _Done:

@@ -19,7 +19,6 @@ Run it alone on a quiet machine (the load average is printed before and after).
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import sys
 import tempfile
@@ -27,16 +26,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import load_average as _load  # noqa: E402
 from _report import write_section  # noqa: E402
 
 from hil.sim.sweep import SweepSpec, execute  # noqa: E402
 from hil.testing import DaskCluster  # noqa: E402
 
 MACHINE = ("wall_s", "cpu_s")
-
-
-def _load() -> str:
-    return "/".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def _status(field: str) -> float:

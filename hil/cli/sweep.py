@@ -48,8 +48,9 @@ def _label(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
-def _spec(args: argparse.Namespace) -> tuple[Any, Any]:
-    """The sweep's spec and its run directory: from the arguments, or from --resume DIR."""
+def _spec(args: argparse.Namespace) -> tuple[Any, Any, Any]:
+    """The sweep's spec, its run directory and its base scenario (the spec's --set applied):
+    from the arguments, or from --resume DIR."""
     from pathlib import Path
 
     from hil.results.rundir import make_run_dir
@@ -64,7 +65,9 @@ def _spec(args: argparse.Namespace) -> tuple[Any, Any]:
         if given:
             raise ScenarioError(f"--resume takes the sweep from DIR/sweep.json: do not give "
                                 f"{', '.join(given)}")
-        return resume_spec(args.resume, jobs=args.jobs), Path(args.resume)
+        spec = resume_spec(args.resume, jobs=args.jobs)
+        return (spec, Path(args.resume),
+                load_scenario(spec.scenario, parse_overrides(list(spec.overrides))))
     if args.seeds < 1:
         raise ScenarioError(f"--seeds must be >= 1, got {args.seeds}")
     if args.first_seed < 0:
@@ -75,22 +78,18 @@ def _spec(args: argparse.Namespace) -> tuple[Any, Any]:
                      seeds=tuple(range(args.first_seed, args.first_seed + args.seeds)),
                      jobs=args.jobs)
     base = load_scenario(scenario, parse_overrides(list(spec.overrides)))
-    return spec, make_run_dir(base.output, f"{base.name}-sweep", args.out)
+    return spec, make_run_dir(base.output, f"{base.name}-sweep", args.out), base
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     import json
 
-    from hil.scenario.loader import load_scenario, parse_overrides
     from hil.sim.cluster import ClusterError
     from hil.sim.sweep import execute
     from hil.transport.messages import json_safe
 
-    spec, run_dir = _spec(args)
-    scheduler = args.scheduler
-    if scheduler is None:
-        scheduler = load_scenario(spec.scenario,
-                                  parse_overrides(list(spec.overrides))).sweep_scheduler
+    spec, run_dir, base = _spec(args)
+    scheduler = base.sweep_scheduler if args.scheduler is None else args.scheduler
     try:
         res = execute(spec, run_dir, progress=not args.quiet, plots=not args.no_plots,
                       scheduler=scheduler, resume=bool(args.resume))
