@@ -25,6 +25,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from drivers.codec import (
+    COUNTER_HORIZON,
     DBC_PATH,
     DriverState,
     FrameDecoder,
@@ -157,14 +158,20 @@ def check_wire(cfg, frames, results, *, jitter):
     last: dict[int, tuple[float, float]] = {}
     ours = FrameDecoder()
     last_counter: dict[int, int] = {}
+    last_t: dict[int, float] = {}
     aliased = 0
     for f in frames:
         assert len(f.data) == 8
         sig = decode(f)
         got = ours.decode(f.arbitration_id, f.data, f.t_release)
         # the 4-bit counter aliases when a multiple of 16 frames of one id were dropped in a
-        # row (jitter bursts): the receiver then must reject it as a repeat; otherwise accept
-        if last_counter.get(f.arbitration_id) == sig["Counter"]:
+        # row (jitter bursts): the receiver then must reject it as a repeat — unless the id
+        # was silent for longer than the counter can tell (COUNTER_HORIZON: it starts afresh);
+        # otherwise accept
+        prev_t = last_t.get(f.arbitration_id)
+        last_t[f.arbitration_id] = f.t_release
+        fresh = prev_t is not None and f.t_release - prev_t > COUNTER_HORIZON
+        if last_counter.get(f.arbitration_id) == sig["Counter"] and not fresh:
             assert jitter and got is None
             aliased += 1
         else:

@@ -400,9 +400,11 @@ def test_forged_commands_are_refused_and_recorded_and_change_nothing(tmp_path):
                and m["topic"] == key}
         # both reasons reported — up to a node's 20 reports a wall second: the controller's
         # may all have gone to the feedback flood (it subscribes to the feedback too, and in
-        # lockstep two floods are well under a second apart); the rest are counted
-        assert {"bad_mac", "replayed"} <= why or (
-            not why and counters[node]["auth.unreported"] > 0), (key, why)
+        # lockstep two floods are well under a second apart), the driver's to the forger's
+        # unsigned commands when its second overlaps the flood; the rest are counted
+        assert why <= {"bad_mac", "replayed", "no_mac"}, (key, why)
+        assert {"bad_mac", "replayed"} <= why or counters[node]["auth.unreported"] > 0, \
+            (key, why)
         # the recorder kept the forgeries apart from the rig's own messages, and counted them
         assert res.summary["foreign_samples"][key] >= 500
         assert any(topic == f"foreign/hil/{scn.rig.vehicle}/{key}" for topic, _, _ in rec)

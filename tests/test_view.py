@@ -19,7 +19,17 @@ from pathlib import Path
 import pytest
 
 from hil.rig.recorder import CAN_SCHEMA, CAN_TOPIC, McapRecorder, message_schema
-from hil.rig.view import CHANNELS, ViewBridge, _quat_zyx, channel_topics, split_param_name
+from hil.rig.view import (
+    BURST,
+    CHANNELS,
+    MAX_RATE,
+    ViewBridge,
+    ViewError,
+    _quat_zyx,
+    _Throttle,
+    channel_topics,
+    split_param_name,
+)
 from hil.scenario.loader import load_scenario
 from hil.testing import as_sets, isolated_rig, reserve_ports, wait_for
 from hil.transport.messages import MESSAGES, encode
@@ -62,7 +72,7 @@ def _nav(k: int) -> bytes:
 def bridge(tmp_path):
     """A bridge on its own ports, with no rig behind it (nothing answers on Zenoh)."""
     scn = load_scenario("figure8", {"rig": isolated_rig(tmp_path.name)})
-    b = ViewBridge(scn, port=0, run_dir=tmp_path).start()
+    b = ViewBridge(scn, port=0, run_dir=tmp_path, max_rate=0).start()  # every message
     try:
         yield b
     finally:
@@ -126,6 +136,101 @@ def test_zenoh_callbacks_never_wait_and_count_what_they_drop(tmp_path):
     assert b.counters["callback_errors"] == 1
 
 
+def _passed(hz: float, rate: float, seconds: float, jitter: float = 0.0) -> int:
+    """Messages of a stream at ``rate`` Hz for ``seconds`` (each period off by up to
+    +-``jitter`` of itself, alternating) that a throttle at ``hz`` lets through."""
+    th = _Throttle(hz)
+    n = int(rate * seconds)
+    return sum(th.allow("k", (i + (jitter if i % 2 else -jitter)) / rate) for i in range(n))
+
+
+def test_the_throttle_leaves_a_wall_run_whole_and_thins_a_faster_one():
+    """Every rate of a wall-clock run (10 Hz topics; feedback 50 Hz, with jitter) passes
+    whole under the default cap; a lockstep run's 143 Hz is cut to the cap (plus one burst);
+    0 is no cap; a key has its own bucket."""
+    assert MAX_RATE > 50.0
+    assert _passed(MAX_RATE, 10.0, 60.0) == 600
+    assert _passed(MAX_RATE, 50.0, 60.0, jitter=0.4) == 3000
+    got = _passed(MAX_RATE, 143.0, 60.0)
+    assert MAX_RATE * 60 <= got <= MAX_RATE * 60 + BURST + 1
+    assert _passed(0.0, 1000.0, 10.0) == 10000
+    th = _Throttle(1.0)
+    assert [th.allow(k, 0.0) for k in ("a", "b") for _ in range(BURST + 1)] == \
+        ([True] * BURST + [False]) * 2
+    with pytest.raises(ViewError, match="max_rate"):
+        ViewBridge(load_scenario("figure8"), max_rate=float("nan"))
+
+
+def test_a_capped_channel_sends_at_its_rate_and_counts_what_it_left_out(tmp_path):
+    """A bridge at max_rate 20 and a burst of 300 nav samples in well under a second: the
+    subscribed client gets the burst allowance and the cap's share, everything else is counted
+    as decimated, and every sample was still decoded (rx)."""
+    scn = load_scenario("figure8", {"rig": isolated_rig(tmp_path.name)})
+    b = ViewBridge(scn, port=0, run_dir=tmp_path, max_rate=20.0).start()
+    c = RawClient("127.0.0.1", b.port)
+    key = "hil/auv1/plant/nav"
+    try:
+        c.subscribe([c.channels()[key]])
+        wait_for(lambda: b._clients, 20.0, "the client subscribed")
+        t0 = time.monotonic()
+        for k in range(300):
+            b._on_sample(_Sample(key, _nav(k)))
+        span = time.monotonic() - t0
+        wait_for(lambda: b.decoder.ok.get("plant/nav", 0) == 300, 20.0, "300 samples decoded")
+        cnt = b.diag_message()["counters"]
+        sent, left = cnt.get(f"sent.{key}", 0), cnt.get(f"decimated.{key}", 0)
+        assert sent + left == 300
+        assert BURST <= sent <= BURST + 20.0 * span + 1
+        got = 0
+        while got < sent:
+            kind, _ = c.recv()
+            got += kind == 2
+        assert got == sent
+    finally:
+        c.close()
+        b.close()
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["view", "--max-rate", "-1"], "--max-rate must be >= 0"),
+    (["view", "--max-rate", "nan"], "--max-rate must be >= 0"),
+    (["launch", "--view-max-rate", "5"], "--view-max-rate needs --view"),
+    (["launch", "--view", "9", "--view-max-rate", "-2"], "--view-max-rate must be >= 0"),
+])
+def test_a_bad_max_rate_is_refused_before_anything_starts(argv, says):
+    r = subprocess.run([sys.executable, "-m", "hil", *argv], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert r.returncode == 2 and says in r.stderr, r.stderr
+
+
+def test_hil_launch_gives_the_view_its_max_rate(tmp_path):
+    """`hil launch --view PORT --view-max-rate 5`: the view it starts thins to 5 a second (its
+    last diag says so, and what it left out for a subscribed client is counted)."""
+    rig = isolated_rig(tmp_path.name)
+    port = _view_port()
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "launch", "figure8", "--clock", "lockstep", "--duration",
+         "200", "--quiet", "--no-plots", "--out", str(run), "--view", str(port),
+         "--view-max-rate", "5", *sum((["--set", s] for s in as_sets(rig)), [])],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: (run / "view.log").exists() and "ws://" in (run / "view.log")
+                 .read_text() or proc.poll() is not None, 120.0, "the view to serve")
+        c = RawClient("127.0.0.1", port)
+        key = "hil/auv1/plant/nav"
+        c.subscribe([c.channels()[key]])
+        assert proc.wait(timeout=300) == 0
+        c.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    diag = json.loads((run / "view-diag.json").read_text())
+    assert diag["stats"]["max_rate"] == 5.0
+    assert diag["counters"][f"decimated.{key}"] > diag["counters"][f"sent.{key}"] > 0
+
+
 def test_a_client_that_stops_reading_is_counted_and_slows_nothing(bridge):
     """A client that subscribes and never reads again: its outbox in the SDK fills and is
     counted (clients.outbox_full), the Zenoh side stays fast, a second client keeps
@@ -183,6 +288,7 @@ def test_a_client_that_stops_reading_is_counted_and_slows_nothing(bridge):
     # itself is the benchmark's, docs/benchmarks.md)
     assert took[int(len(took) * 0.99)] < 0.05 and took[-1] < 0.5
     assert bridge.counters.get("drop.queue", 0) == 0
+    wait_for(lambda: bridge.decoder.ok.get("plant/nav") == k, 20.0, "every sample decoded")
     diag = bridge.diag_message()
     assert diag["counters"]["clients.outbox_full"] >= 1
     assert diag["counters"]["rx.plant/nav"] == k

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -158,9 +159,16 @@ def _cmd_launch(args: argparse.Namespace) -> int:
         over.setdefault("run", {})["duration"] = args.duration
     if args.view is not None and not 0 < args.view <= 65535:
         raise ValueError(f"--view PORT must be in [1, 65535], got {args.view}")
+    if args.view_max_rate is not None:
+        if args.view is None:
+            raise ValueError("--view-max-rate needs --view")
+        if not (math.isfinite(args.view_max_rate) and args.view_max_rate >= 0):
+            raise ValueError(f"--view-max-rate must be >= 0 (0: every message), got "
+                             f"{args.view_max_rate}")
     scn = load_scenario(args.scenario, over)
     run_dir = make_run_dir(scn.output, f"{scn.name}-rig", args.out)
-    res = launch(scn, run_dir, progress=not args.quiet, view_port=args.view)
+    res = launch(scn, run_dir, progress=not args.quiet, view_port=args.view,
+                 view_max_rate=args.view_max_rate)
     s = res.summary
     if not args.no_plots and (run_dir / "timeseries.parquet").exists():
         from hil.results.report import write_report
@@ -242,9 +250,16 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG plots")
-    p.add_argument("--view", nargs="?", type=int, const=8765, metavar="PORT",
+    from hil.rig.view_defaults import DEFAULT_PORT, MAX_RATE
+
+    p.add_argument("--view", nargs="?", type=int, const=DEFAULT_PORT, metavar="PORT",
                    help="serve the run to Foxglove with hil view beside the nodes, on "
-                        "ws://127.0.0.1:PORT (default 8765; its log: RUN_DIR/view.log)")
+                        f"ws://127.0.0.1:PORT (default {DEFAULT_PORT}; its log: "
+                        "RUN_DIR/view.log)")
+    p.add_argument("--view-max-rate", type=float, metavar="HZ",
+                   help=f"hil view --max-rate: messages a second per channel at most (default "
+                        f"{MAX_RATE:g}: a lockstep run is thinned for the viewer, a wall run "
+                        "never; 0: every message)")
     _add_zenoh_arguments(p)
     p.set_defaults(func=_cmd_launch)
 

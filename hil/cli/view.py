@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from dataclasses import replace
@@ -38,6 +39,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be in [0, 65535], got {args.port}")
+    if not (math.isfinite(args.max_rate) and args.max_rate >= 0):
+        raise UserError(f"--max-rate must be >= 0 (0: every message), got {args.max_rate}")
     scn = load_scenario(args.scenario, _rig_overrides(args))
     rig = scn.rig
     if args.vehicle is not None:
@@ -47,7 +50,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     scn = replace(scn, rig=rig)
     run_dir = Path(args.run_dir) if args.run_dir else None
     bridge = ViewBridge(scn, host=args.host, port=args.port, read_only=read_only, user=user,
-                        auth_key=key_from_env(), run_dir=run_dir)
+                        auth_key=key_from_env(), run_dir=run_dir, max_rate=args.max_rate)
     install_stop_handlers(bridge.stop)
     try:
         bridge.start()
@@ -68,6 +71,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
+    from hil.rig.view_defaults import DEFAULT_PORT, MAX_RATE
+
     p = subparsers.add_parser(
         "view", help="serve the running rig to Foxglove: 3-D scene, plots, parameters",
         description="Join the rig as a connect-only Zenoh peer (the scenario's [rig] endpoints, "
@@ -80,12 +85,18 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "giving the rig's endpoints, vehicle and path (default: figure8)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to serve on (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8765,
-                   help="WebSocket port (default 8765; 0: any free port, printed)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"WebSocket port (default {DEFAULT_PORT}; 0: any free port, printed)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="override a scenario value, e.g. rig.zenoh_port=7460 (repeatable)")
     p.add_argument("--params", metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument("--vehicle", help="vehicle name (default: the scenario's rig.vehicle)")
+    p.add_argument("--max-rate", type=float, default=MAX_RATE, metavar="HZ",
+                   help=f"messages a wall second per channel at most (default {MAX_RATE:g}, "
+                        "/can per frame id): above every rate of a wall-clock run, so only a "
+                        "run faster than real time (lockstep) is thinned for the viewer, "
+                        "counted as decimated.<channel> in /view/diag; run.mcap has every "
+                        "message; 0: send every message")
     p.add_argument("--read-only", action="store_true",
                    help="refuse every parameter set from Foxglove (the panel shows values)")
     p.add_argument("--run-dir", help="write the view's last counters to RUN_DIR/view-diag.json")

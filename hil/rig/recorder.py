@@ -12,6 +12,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import orjson
+
 from hil.transport.messages import MESSAGES, json_safe
 
 __all__ = ["McapRecorder", "read_mcap", "message_schema", "CAN_TOPIC",
@@ -42,7 +44,14 @@ def message_schema(message_type: str) -> tuple[str, dict[str, Any]]:
 
 
 def to_json(msg: dict[str, Any]) -> bytes:
-    """JSON of a decoded message; NaN/inf (not JSON) become null — walked only when present."""
+    """JSON of a decoded message; NaN/inf (not JSON) become null. orjson (a tenth of the
+    standard library's time: the recorder and the live view encode every message); what it
+    does not take (numpy scalars, keys that are not strings, integers beyond 64 bits) goes
+    through the standard library."""
+    try:
+        return orjson.dumps(msg)
+    except TypeError:
+        pass
     try:
         return json.dumps(msg, allow_nan=False).encode()
     except ValueError:

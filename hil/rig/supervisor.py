@@ -91,10 +91,13 @@ END_TOKEN_SLACK_S = 0.5  # s before its last step a plant's token may go at a cl
 
 
 def launch(scn: Any, run_dir: Path, progress: bool = True, hang_timeout: float | None = None,
-           start_timeout: float = 30.0, view_port: int | None = None) -> LaunchResult:
+           start_timeout: float = 30.0, view_port: int | None = None,
+           view_max_rate: float | None = None) -> LaunchResult:
     """Run the scenario on the four-process rig (``hil launch``): see :class:`Supervisor`.
-    ``view_port``: also serve it to Foxglove on that port (``hil launch --view``)."""
-    return Supervisor(scn, run_dir, progress, hang_timeout, start_timeout, view_port).run()
+    ``view_port``: also serve it to Foxglove on that port (``hil launch --view``), at most
+    ``view_max_rate`` messages a second per channel (None: hil view's default)."""
+    return Supervisor(scn, run_dir, progress, hang_timeout, start_timeout, view_port,
+                      view_max_rate).run()
 
 
 class Supervisor:
@@ -103,9 +106,10 @@ class Supervisor:
 
     def __init__(self, scn: Any, run_dir: Path, progress: bool = True,
                  hang_timeout: float | None = None, start_timeout: float = 30.0,
-                 view_port: int | None = None) -> None:
+                 view_port: int | None = None, view_max_rate: float | None = None) -> None:
         self.scn, self.rig, self.run_dir = scn, scn.rig, Path(run_dir)
         self.view_port = view_port  # hil view beside the nodes (hil launch --view)
+        self.view_max_rate = view_max_rate
         self.view: subprocess.Popen | None = None
         self.progress, self.hang_timeout, self.start_timeout = progress, hang_timeout, \
             start_timeout
@@ -347,6 +351,8 @@ class Supervisor:
             return
         argv = [sys.executable, "-m", "hil.cli", "view", str(scen_file), "--port",
                 str(self.view_port), "--run-dir", str(self.run_dir)]
+        if self.view_max_rate is not None:
+            argv += ["--max-rate", repr(float(self.view_max_rate))]
         if self.rig.secure and not os.environ.get("HIL_ZENOH_CREDENTIALS"):
             from hil.transport.secure import load_profile
 

@@ -34,10 +34,16 @@ profile's read-only users) refuses every set with that reason; values then come 
 parameter events the view sees.
 
 It never slows the rig: the Zenoh callbacks only hand the raw sample to a bounded queue (a full
-queue drops and counts, ``drop.queue``); one worker thread decodes, encodes and logs to the
+queue drops and counts, ``drop.queue``); one worker thread takes what arrived every
+``BATCH_S`` (one wake-up for many messages, not one each), decodes, encodes and logs to the
 SDK, which never blocks either: each client has its own outbox of ``BACKLOG`` messages, the
 oldest dropped when a client does not read (the SDK reports that once per client, counted as
-``clients.outbox_full``).
+``clients.outbox_full``). A channel is sent at most ``max_rate`` messages a wall second
+(``MAX_RATE`` by default; /can per frame id): above every rate of a wall-clock run (feedback,
+the fastest, is 50 Hz), so only a run faster than real time (lockstep) is thinned for the
+viewer — what was left out is counted (``decimated.<channel>``), every message is still
+decoded (the events on /log and the scene see them all), and ``run.mcap`` has every one.
+``max_rate`` 0 sends every message.
 """
 
 from __future__ import annotations
@@ -46,7 +52,6 @@ import json
 import logging
 import math
 import os
-import queue
 import socket
 import threading
 import time
@@ -59,16 +64,19 @@ from hil.rig.node import SUPERVISOR_ENV, SUPERVISOR_POLL
 from hil.rig.plant import LOCKSTEP_TIMEOUT
 from hil.rig.recorder import CAN_SCHEMA, CAN_TOPIC, CanRecords, message_schema, to_json
 from hil.rig.supervisor import HANG_PERIODS, HANG_RULES
+from hil.rig.view_defaults import DEFAULT_PORT, MAX_RATE
 from hil.transport.auth import REPLAY_WINDOW, ReplayGuard, Signer
 from hil.transport.messages import TopicDecoder, json_safe
 from hil.transport.session import undeclare_all
 from hil.transport.topics import NODES, TOPICS, alive_key
 
-__all__ = ["ViewBridge", "ViewError", "CHANNELS", "DEFAULT_PORT", "QUEUE_MAX", "BACKLOG",
+__all__ = ["ViewBridge", "ViewError", "CHANNELS", "DEFAULT_PORT", "MAX_RATE", "QUEUE_MAX",
+           "BACKLOG",
            "channel_topics", "param_name", "split_param_name"]
 
-DEFAULT_PORT = 8765
 QUEUE_MAX = 4096  # samples between the Zenoh callbacks and the worker; beyond: dropped, counted
+BATCH_S = 0.01  # s between two turns of the worker (it takes everything that arrived)
+BURST = 10  # messages a channel may send at once above max_rate (jitter of a wall run)
 BACKLOG = 256  # messages the SDK holds for a client that does not read (then drops the oldest)
 SCENE_HZ = 10.0  # wall-clock rate of the scene and trail updates at most
 TF_HZ = 50.0  # wall-clock rate of the vehicle's transform at most
@@ -137,6 +145,30 @@ class _Rate:
         return True
 
 
+class _Throttle:
+    """At most ``hz`` messages a second per key, with a burst of BURST (a token bucket: a
+    channel at its rate with jitter is never thinned); ``hz`` 0: every message."""
+
+    def __init__(self, hz: float) -> None:
+        self.hz = float(hz)
+        self._buckets: dict[Any, list[float]] = {}  # key -> [tokens, time]
+
+    def allow(self, key: Any, now: float) -> bool:
+        if self.hz <= 0:
+            return True
+        b = self._buckets.get(key)
+        if b is None:
+            self._buckets[key] = [BURST - 1.0, now]
+            return True
+        tokens = min(float(BURST), b[0] + (now - b[1]) * self.hz)
+        b[1] = now
+        if tokens >= 1.0:
+            b[0] = tokens - 1.0
+            return True
+        b[0] = tokens
+        return False
+
+
 class _OutboxCounter(logging.Handler):
     """Counts the SDK's "outbox for client ... full" reports (one per client that stopped
     reading: from then on the SDK drops that client's oldest messages)."""
@@ -164,7 +196,7 @@ class ViewBridge:
     def __init__(self, scn: Any, host: str = "127.0.0.1", port: int = DEFAULT_PORT,
                  read_only: bool = False, user: str = "", auth_key: bytes | None = None,
                  run_dir: Path | None = None, queue_max: int = QUEUE_MAX,
-                 backlog: int = BACKLOG) -> None:
+                 backlog: int = BACKLOG, max_rate: float = MAX_RATE) -> None:
         self.scn, self.rig = scn, scn.rig
         self.vehicle = self.rig.vehicle
         self.host, self.port = host, int(port)
@@ -173,7 +205,15 @@ class ViewBridge:
         self.backlog = int(backlog)
         self.lockstep = self.rig.clock == "lockstep"
         self.stop = threading.Event()
-        self._q: queue.Queue = queue.Queue(maxsize=int(queue_max))
+        if not (math.isfinite(max_rate) and max_rate >= 0):
+            raise ViewError(f"max_rate must be a number >= 0 (0: every message), got "
+                            f"{max_rate!r}")
+        self.max_rate = float(max_rate)
+        self._throttle = _Throttle(self.max_rate)
+        # the hand-over from the Zenoh callbacks and the CAN reader to the worker: appends and
+        # pops of a deque are atomic, and nobody waits on it (the worker looks every BATCH_S)
+        self._q: deque = deque()
+        self.queue_max = int(queue_max)
         self._lock = threading.Lock()
         self.counters: dict[str, float] = {}
         self.stats: dict[str, float] = {}
@@ -196,7 +236,9 @@ class ViewBridge:
         self._events: deque = deque()  # times of the last /log lines (rate limit)
         self._trail: deque = deque(maxlen=TRAIL_POINTS)
         self._truth: dict[str, Any] | None = None
-        self._desired: tuple[float, float, float] | None = None
+        self._t_ref: float | None = None  # the latest command's reference time
+        self._desired: tuple[float, tuple[float, float, float]] | None = None  # (t_ref, point)
+        self._lim_raw: dict[str, Any] = {}  # applied's last limit flags, per axis
         self._scene_rate, self._tf_rate = _Rate(SCENE_HZ), _Rate(TF_HZ)
         self._time_rate = _Rate(TIME_HZ)
         self._static_due = 0.0
@@ -226,7 +268,8 @@ class ViewBridge:
             counters = {**self.counters, **self.decoder.counters()}
             stats = dict(self.stats)
             stats["clients.subscribed"] = float(len(self._clients))
-            stats["queue.depth"] = float(self._q.qsize())
+            stats["queue.depth"] = float(len(self._q))
+            stats["max_rate"] = self.max_rate
         return {"t": float(self.t_sim), "node": "view", "state": self.state,
                 "counters": {k: float(v) for k, v in counters.items()},
                 "stats": {k: float(v) for k, v in stats.items()}}
@@ -362,10 +405,10 @@ class ViewBridge:
 
     # -- Zenoh callbacks: hand over, never block ---------------------------------------------
     def _put(self, item: tuple) -> None:
-        try:
-            self._q.put_nowait(item)
-        except queue.Full:
+        if len(self._q) >= self.queue_max:
             self.count("drop.queue")
+        else:
+            self._q.append(item)
 
     def _on_sample(self, sample: Any) -> None:
         try:
@@ -409,9 +452,13 @@ class ViewBridge:
                         self.stop.wait(5.0)
                         continue
                 f = bus.recv(0.1)
-                if f is not None:
+                if f is None:
+                    continue
+                while f is not None:  # what queued up since the last turn, then a pause
                     self._put(("can", f.arbitration_id, bytes(f.data), bool(f.is_extended_id),
                                time.monotonic()))
+                    f = bus.recv(0.0)
+                self.stop.wait(BATCH_S)
         finally:
             if bus is not None:
                 bus.close()
@@ -423,25 +470,29 @@ class ViewBridge:
         next_hang = time.monotonic()
         lag: deque = deque(maxlen=2048)
         depth_max = 0
-        while not self.stop.is_set():
-            try:
-                item = self._q.get(timeout=0.05)
-            except queue.Empty:
-                item = None
+        q = self._q
+        can_ch = self.channels[CAN_TOPIC]
+        while not self.stop.wait(BATCH_S):
             now = time.monotonic()
-            if item is not None:
-                depth_max = max(depth_max, self._q.qsize() + 1)
+            depth_max = max(depth_max, len(q))
+            while q:
+                item = q.popleft()
                 lag.append(now - item[-1])
                 try:
                     if item[0] == "z":
-                        self._handle(item[1], item[2], item[3], now)
+                        self._handle(item[1], item[2], item[3], item[4])
                     elif item[0] == "can":
-                        rec = can_records(item[1], item[2], item[3])
-                        self._log_json(CAN_TOPIC, rec)
+                        if not can_ch.has_sinks():
+                            continue
+                        if self._throttle.allow(("can", item[1]), item[4]):
+                            self._log_json(CAN_TOPIC, can_records(item[1], item[2], item[3]))
+                        else:
+                            self.count(f"decimated.{CAN_TOPIC}")
                     elif item[0] == "alive":
                         self._handle_alive(item[1], item[2])
                 except Exception:
                     self.count("worker_errors")
+            now = time.monotonic()
             try:
                 if now >= next_hang:
                     next_hang = now + HANG_CHECK_S
@@ -492,7 +543,11 @@ class ViewBridge:
             self.t_sim = float(ts)
         ch = self.channels[key]
         if ch.has_sinks():
-            ch.log(to_json(msg), log_time=self._ns(float(ts) if stamped else self.t_sim))
+            if self._throttle.allow(key, now):
+                ch.log(to_json(msg), log_time=self._ns(float(ts) if stamped else self.t_sim))
+                self.count(f"sent.{key}")
+            else:
+                self.count(f"decimated.{key}")
         getattr(self, f"_on_{t.name}", _ignore)(t.node, msg, now)
 
     def _genuine(self, key: str, payload: bytes, mac: bytes | None) -> bool:
@@ -547,16 +602,29 @@ class ViewBridge:
     def _on_command(self, node: str, msg: dict[str, Any], now: float) -> None:
         t_ref = msg.get("t_ref")
         if _finite(t_ref):
+            self._t_ref = float(t_ref)  # the desired point is found when the scene is drawn
+
+    def _desired_point(self) -> tuple[float, float, float] | None:
+        """The reference's point at the latest command's t_ref (None before one)."""
+        if self._t_ref is None:
+            return None
+        if self._desired is None or self._desired[0] != self._t_ref:
             try:
-                d = self.scn.reference.desired(float(t_ref))
-                self._desired = (d.x, d.y, d.z)
+                d = self.scn.reference.desired(self._t_ref)
+                self._desired = (self._t_ref, (d.x, d.y, d.z))
             except Exception:
                 self.count("scene.reference_errors")
+                return None
+        return self._desired[1]
 
     def _on_applied(self, node: str, msg: dict[str, Any], now: float) -> None:
         from drivers.limits import Limit
 
         for axis, f in (("n", "lim_n"), ("delta_s", "lim_s"), ("delta_r", "lim_r")):
+            raw = msg[f]
+            if raw == self._lim_raw.get(axis, 0):
+                continue  # the flags as before (most steps: none): nothing to tell
+            self._lim_raw[axis] = raw
             try:
                 names = tuple(Limit(int(msg[f])).names())
             except Exception:
@@ -793,16 +861,16 @@ class ViewBridge:
             spheres=[SpherePrimitive(pose=pose(L / 2, 0.0, 0.0, (0.0, 0.0, 0.0, 1.0)),
                                      size=Vector3(x=D * 0.9, y=D, z=D), color=body)],
             cubes=fins)]
-        if self._desired is not None and _finite(*self._desired):
+        desired = self._desired_point()
+        if desired is not None and _finite(*desired):
             entities.append(SceneEntity(
                 timestamp=ts, frame_id=WORLD_FRAME, id="desired", spheres=[SpherePrimitive(
-                    pose=pose(*self._desired, (0.0, 0.0, 0.0, 1.0)),
+                    pose=pose(*desired, (0.0, 0.0, 0.0, 1.0)),
                     size=Vector3(x=0.3, y=0.3, z=0.3), color=Color(r=0.1, g=0.9, b=0.2, a=1.0))],
                 lines=[LinePrimitive(
                     type=LinePrimitiveLineType.LineStrip, thickness=1.0, scale_invariant=True,
                     points=[Point3(x=msg["x"], y=msg["y"], z=msg["z"]),
-                            Point3(x=self._desired[0], y=self._desired[1],
-                                   z=self._desired[2])],
+                            Point3(x=desired[0], y=desired[1], z=desired[2])],
                     color=Color(r=0.1, g=0.9, b=0.2, a=0.6))]))
         cn, ce, cd = msg["cn"], msg["ce"], msg["cd"]
         if _finite(cn, ce, cd):

@@ -18,7 +18,6 @@ talking to hand-made peers must; give each process of a hand-assembled rig the s
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import os
 import secrets
@@ -59,10 +58,10 @@ class Signer:
         self._key = bytes(key)
 
     def sign(self, key_expr: str, payload: bytes) -> bytes:
-        h = hmac.new(self._key, key_expr.encode(), hashlib.sha256)
-        h.update(b"\x00")
-        h.update(payload)
-        return h.digest()[:MAC_BYTES]
+        # HMAC-SHA256 over key expression, NUL, payload; one-shot (OpenSSL's, every message
+        # of the rig is signed and checked: a fifth of the incremental object's time)
+        return hmac.digest(self._key, key_expr.encode() + b"\x00" + payload,
+                           "sha256")[:MAC_BYTES]
 
     def verify(self, key_expr: str, payload: bytes, mac: bytes | None) -> bool:
         return mac is not None and len(mac) == MAC_BYTES and \

@@ -196,6 +196,8 @@ def encode(name: str, values: Mapping[str, Any] | None = None, /, **kw: Any) -> 
 
 
 def _check(mt: MessageType, f: Field, v: Any) -> Any:
+    if type(v) is float and f.kind == "f" or type(v) is int and f.kind == "i":
+        return v  # the common case, decided at once (every node decodes every input)
     ok = _TYPES[f.kind]
     if f.kind in "fFi" and isinstance(v, bool):
         raise MessageError(f"{mt.name}.{f.name}: expected a number, got a bool")
@@ -235,7 +237,8 @@ def decode(name: str, payload: bytes) -> dict[str, Any]:
         raise MessageError(f"{name}: version {row[1]!r}, this node speaks {mt.version}")
     if len(row) != 2 + len(mt.fields):
         raise MessageError(f"{name}: {len(row) - 2} fields, expected {len(mt.fields)}")
-    return {f.name: _check(mt, f, v) for f, v in zip(mt.fields, row[2:])}
+    return {f.name: v if type(v) is float and f.kind == "f" else _check(mt, f, v)
+            for f, v in zip(mt.fields, row[2:])}
 
 
 class TopicDecoder:
