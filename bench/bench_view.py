@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -56,6 +57,29 @@ def _steal() -> int:
         return int(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8])
     except (OSError, IndexError, ValueError):
         return 0
+
+
+def _cpu_of(run_dir: Path, stop: threading.Event, out: dict) -> None:
+    """The CPU seconds (user + system) of the `hil view` process serving ``run_dir``, sampled
+    every 0.2 s until ``stop`` (the last sample: it misses at most its last 0.2 s)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    pid = None
+    while not stop.wait(0.2):
+        if pid is None:
+            for d in Path("/proc").iterdir():
+                try:
+                    cmd = (d / "cmdline").read_bytes().split(b"\0")
+                except (OSError, ValueError):
+                    continue
+                if b"view" in cmd and str(run_dir).encode() in cmd:
+                    pid = d.name
+                    break
+            continue
+        try:
+            f = (Path("/proc") / pid / "stat").read_text().rsplit(")", 1)[1].split()
+            out["view_cpu"] = (int(f[11]) + int(f[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
 
 
 def _launch(out: Path, clock: str, duration: float, view_port: int | None) -> subprocess.Popen:
@@ -133,8 +157,12 @@ def run(out: Path, clock: str, duration: float, client: str | None, view: bool,
     that stalls ``stall_s`` s (then leaves) instead of reading."""
     port = _view_port() if view else None
     steal0 = _steal()
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = _launch(out, clock, duration, port)
-    got = {"n": 0}
+    got: dict = {"n": 0, "view_cpu": 0.0}
+    done = threading.Event()
+    if view:
+        threading.Thread(target=_cpu_of, args=(out, done, got), daemon=True).start()
     if view and client is not None:
         _wait_view(out, proc)
         if stall_s is not None:
@@ -144,6 +172,10 @@ def run(out: Path, clock: str, duration: float, client: str | None, view: bool,
         else:
             _reader(_client(port, client), got)
     s = _finish(proc, out, duration + 120)
+    done.set()
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    s["_cpu"] = ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime  # all of the run
+    s["_view_cpu"] = got["view_cpu"]
     s["_received"] = got["n"]
     s["_steal"] = _steal() - steal0
     s["_step_rate"] = 10.0 * float(s["_plant"]["stats"]["real_time_factor"])
@@ -162,7 +194,11 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="a short smoke run (a few minutes)")
     ap.add_argument("--write", action="store_true", help="write docs/benchmarks.md")
     ap.add_argument("--rounds", type=int, default=5, help="lockstep rounds (default 5)")
+    ap.add_argument("--lockstep-only", action="store_true",
+                    help="only part 2 (no --write: the section has both)")
     args = ap.parse_args()
+    if args.lockstep_only and args.write:
+        ap.error("--lockstep-only does not write docs/benchmarks.md")
     wall_s, stall_s = (12.0, 10.0) if args.quick else (40.0, 10.0)
     n_plain, n_read, n_stall = (1, 1, 1) if args.quick else (3, 2, 2)
     lock_s, rounds = (60.0, 1) if args.quick else (300.0, args.rounds)
@@ -170,7 +206,8 @@ def main() -> None:
     with TemporaryDirectory(prefix="bench-view-") as tmp:
         t = Path(tmp)
         wall: dict[str, list[dict]] = {"plain": [], "read": [], "stall": []}
-        for i in range(max(n_plain, n_read, n_stall)):  # interleaved: drift hits all alike
+        for i in range(0 if args.lockstep_only else max(n_plain, n_read, n_stall)):
+            # interleaved: the host's drift hits all kinds alike
             if i < n_plain:
                 wall["plain"].append(run(t / f"wall-plain-{i}", "wall", wall_s, None, False))
             if i < n_read:
@@ -182,6 +219,27 @@ def main() -> None:
         for i in range(rounds):
             for kind, view, client in LOCK_KINDS:
                 lock[kind].append(run(t / f"lock-{kind}-{i}", "lockstep", lock_s, client, view))
+    rows = lock_rows(lock, lock_s, rounds) if args.lockstep_only else \
+        wall_rows(wall, wall_s, stall_s) + [""] + lock_rows(lock, lock_s, rounds)
+    steal = [s["_steal"] for v in lock.values() for s in v]
+    dec = [sum(v for k, v in s["_view"]["counters"].items() if k.startswith("decimated."))
+           for s in lock["all"] if s["_view"]]
+    rows += [
+        "",
+        f"CPU steal per lockstep run: {min(steal)} to {max(steal)} ticks (of "
+        f"{os.cpu_count() or 1} x 100 a second). The every-channel client's runs left out "
+        f"{', '.join(f'{d:.0f}' for d in dec)} messages for the viewer (--max-rate, counted "
+        f"`decimated.<channel>`; run.mcap has every one). Load average at the start: {load0}."
+        + (" (--quick: one run of each, no noise.)" if args.quick else ""),
+    ]
+    body = "\n".join(rows)
+    print(body)
+    if args.write:
+        write_section("view", "Live view (hil view): a stalled client and the lockstep rate",
+                      "`python bench/bench_view.py`\n\n" + body)
+
+
+def wall_rows(wall: dict, wall_s: float, stall_s: float) -> list[str]:
     p = {k: [_p99(s) for s in v] for k, v in wall.items()}
     noise = max(p["plain"]) - min(p["plain"]) if len(p["plain"]) > 1 else float("nan")
     mean_plain = statistics.mean(p["plain"])
@@ -214,11 +272,17 @@ def main() -> None:
         f"{max(abs(x - mean_plain) for x in p['read']) * 1e3:.3f} ms. In the stalled runs the "
         f"bridge counted `clients.outbox_full` = {outbox}, `drop.queue` = {dropped}, and sent "
         f"{each(sent)} messages (its queue's depth at most {depth}).",
-        "",
+    ]
+    return rows
+
+
+def lock_rows(lock: dict, lock_s: float, rounds: int) -> list[str]:
+    rows = [
         f"| lockstep run (figure8, {lock_s:.0f} s simulated) | stepping rate (steps/s), by "
         f"round | median ratio to the round's run without a view | launch-level rate "
-        f"(median) | messages the client received (median) |",
-        "|---|---|---|---|---|",
+        f"(median) | CPU ms a step: rig / view (median) | messages the client received "
+        f"(median) |",
+        "|---|---|---|---|---|---|",
     ]
     base = [s["_step_rate"] for s in lock["none"]]
     for kind, _, client in LOCK_KINDS:
@@ -227,25 +291,13 @@ def main() -> None:
         launch_rate = statistics.median(10.0 * float(s["timing"]["real_time_factor"])
                                         for s in lock[kind])
         recv = statistics.median(s["_received"] for s in lock[kind]) if client else 0
+        steps = lock_s * 10.0
+        rig_ms = statistics.median((s["_cpu"] - s["_view_cpu"]) / steps * 1e3 for s in lock[kind])
+        view_ms = statistics.median(s["_view_cpu"] / steps * 1e3 for s in lock[kind])
         rows.append(f"| {LOCK_LABELS[kind]} | {' / '.join(f'{r:.1f}' for r in rates)} | "
-                    f"{(ratio - 1) * 100:+.1f} % | {launch_rate:.1f} | {recv:.0f} |")
-    steal = [s["_steal"] for v in lock.values() for s in v]
-    dec = [sum(v for k, v in s["_view"]["counters"].items() if k.startswith("decimated."))
-           for s in lock["all"] if s["_view"]]
-    rows += [
-        "",
-        f"CPU steal per lockstep run: {min(steal)} to {max(steal)} ticks (of "
-        f"{os.cpu_count() or 1} x 100 a second). The every-channel client's runs left out "
-        f"{', '.join(f'{d:.0f}' for d in dec)} messages for the viewer (--max-rate, counted "
-        f"`decimated.<channel>`; run.mcap has every one). Load average at the start: {load0}."
-        + (" (--quick: one run of each, no noise.)" if args.quick else ""),
-    ]
-    body = "\n".join(rows)
-    print(body)
-    if args.write:
-        write_section("view", "Live view (hil view): a stalled client and the lockstep rate",
-                      "`python bench/bench_view.py`\n\n" + body)
-
+                    f"{(ratio - 1) * 100:+.1f} % | {launch_rate:.1f} | {rig_ms:.2f} / "
+                    f"{view_ms:.2f} | {recv:.0f} |")
+    return rows
 
 if __name__ == "__main__":
     main()

@@ -161,31 +161,46 @@ def test_the_throttle_leaves_a_wall_run_whole_and_thins_a_faster_one():
         ViewBridge(load_scenario("figure8"), max_rate=float("nan"))
 
 
+def _applied(k: int) -> bytes:
+    vals = {f.name: 0 if f.kind == "i" else 0.0 for f in MESSAGES["applied"].fields}
+    vals.update(k=k, t=k * 0.1, accepted=True, state="ACTIVE")
+    return encode("applied", vals)
+
+
 def test_a_capped_channel_sends_at_its_rate_and_counts_what_it_left_out(tmp_path):
-    """A bridge at max_rate 20 and a burst of 300 nav samples in well under a second: the
-    subscribed client gets the burst allowance and the cap's share, everything else is counted
-    as decimated, and every sample was still decoded (rx)."""
+    """A bridge at max_rate 20 and bursts of 300 nav and 300 applied samples in well under a
+    second: the subscribed client gets the burst allowance and the cap's share of each, the
+    rest is counted as decimated; nav (THINNED) beyond the cap is not even decoded, applied
+    (its limit flags make events) is decoded whole."""
     scn = load_scenario("figure8", {"rig": isolated_rig(tmp_path.name)})
     b = ViewBridge(scn, port=0, run_dir=tmp_path, max_rate=20.0).start()
     c = RawClient("127.0.0.1", b.port)
-    key = "hil/auv1/plant/nav"
+    nav, app = "hil/auv1/plant/nav", "hil/auv1/driver/applied"
     try:
-        c.subscribe([c.channels()[key]])
-        wait_for(lambda: b._clients, 20.0, "the client subscribed")
+        chans = c.channels()
+        c.subscribe([chans[nav], chans[app]])
+        wait_for(lambda: b._clients.get(next(iter(b._clients), None), 0) >= 2, 20.0,
+                 "the client subscribed to both")
         t0 = time.monotonic()
         for k in range(300):
-            b._on_sample(_Sample(key, _nav(k)))
+            b._on_sample(_Sample(nav, _nav(k)))
+            b._on_sample(_Sample(app, _applied(k)))
         span = time.monotonic() - t0
-        wait_for(lambda: b.decoder.ok.get("plant/nav", 0) == 300, 20.0, "300 samples decoded")
+        wait_for(lambda: b.decoder.ok.get("driver/applied", 0) == 300, 20.0,
+                 "300 applied decoded")
         cnt = b.diag_message()["counters"]
-        sent, left = cnt.get(f"sent.{key}", 0), cnt.get(f"decimated.{key}", 0)
-        assert sent + left == 300
-        assert BURST <= sent <= BURST + 20.0 * span + 1
+        for key in (nav, app):
+            sent, left = cnt.get(f"sent.{key}", 0), cnt.get(f"decimated.{key}", 0)
+            assert sent + left == 300
+            assert BURST <= sent <= BURST + 20.0 * span + 1
+        assert cnt["rx.plant/nav"] == cnt[f"sent.{nav}"]  # the rest never decoded
+        assert cnt["rx.driver/applied"] == 300
+        want = cnt[f"sent.{nav}"] + cnt[f"sent.{app}"]
         got = 0
-        while got < sent:
+        while got < want:
             kind, _ = c.recv()
             got += kind == 2
-        assert got == sent
+        assert got == want
     finally:
         c.close()
         b.close()

@@ -41,9 +41,11 @@ oldest dropped when a client does not read (the SDK reports that once per client
 ``clients.outbox_full``). A channel is sent at most ``max_rate`` messages a wall second
 (``MAX_RATE`` by default; /can per frame id): above every rate of a wall-clock run (feedback,
 the fastest, is 50 Hz), so only a run faster than real time (lockstep) is thinned for the
-viewer — what was left out is counted (``decimated.<channel>``), every message is still
-decoded (the events on /log and the scene see them all), and ``run.mcap`` has every one.
-``max_rate`` 0 sends every message.
+viewer — what was left out is counted (``decimated.<channel>``) and ``run.mcap`` has every
+one. Every message the events on /log need is decoded (clock, applied, feedback, the states,
+parameter sets...); nav, truth and command beyond the rate are left out before decoding
+(``THINNED``: the scene, the trail and the time take a sample now and then; the trail's points
+are then further apart). ``max_rate`` 0 takes and sends every message.
 """
 
 from __future__ import annotations
@@ -77,6 +79,11 @@ __all__ = ["ViewBridge", "ViewError", "CHANNELS", "DEFAULT_PORT", "MAX_RATE", "Q
 QUEUE_MAX = 4096  # samples between the Zenoh callbacks and the worker; beyond: dropped, counted
 BATCH_S = 0.01  # s between two turns of the worker (it takes everything that arrived)
 BURST = 10  # messages a channel may send at once above max_rate (jitter of a wall run)
+# topics whose every message the view does not need (their channel, the time, the scene, the
+# trail, the desired point take a sample now and then): beyond max_rate they are left out
+# before decoding. The others are decoded whole (the events on /log: the clock's last tick,
+# limit hits, stale feedback, states, parameter sets...), their channels thinned on sending.
+THINNED = frozenset({"nav", "truth", "command"})
 BACKLOG = 256  # messages the SDK holds for a client that does not read (then drops the oldest)
 SCENE_HZ = 10.0  # wall-clock rate of the scene and trail updates at most
 TF_HZ = 50.0  # wall-clock rate of the vehicle's transform at most
@@ -525,6 +532,10 @@ class ViewBridge:
     def _handle(self, t: Any, payload: bytes, mac: bytes | None, now: float) -> None:
         key = t.key(self.vehicle)
         label = f"{t.node}/{t.name}"
+        thin = t.name in THINNED and self.max_rate > 0
+        if thin and not self._throttle.allow(key, now):
+            self.count(f"decimated.{key}")  # left out before decoding: nothing needs it
+            return
         if self.signer is not None and not self._genuine(key, payload, mac):
             self.count(f"foreign.{label}")
             msg = self.decoder(f"foreign/{label}", t.message, payload)
@@ -543,7 +554,7 @@ class ViewBridge:
             self.t_sim = float(ts)
         ch = self.channels[key]
         if ch.has_sinks():
-            if self._throttle.allow(key, now):
+            if thin or self._throttle.allow(key, now):
                 ch.log(to_json(msg), log_time=self._ns(float(ts) if stamped else self.t_sim))
                 self.count(f"sent.{key}")
             else:
