@@ -206,6 +206,39 @@ def test_a_capped_channel_sends_at_its_rate_and_counts_what_it_left_out(tmp_path
         b.close()
 
 
+def test_forgeries_spend_no_share_of_the_rigs_rate(tmp_path):
+    """With the run key and a cap: 50 forged nav samples (a wrong MAC) first, then 50 of the
+    rig's: every forgery is counted as foreign, and the rig's own still get the whole burst
+    allowance (the cap is checked after the MAC)."""
+    from hil.transport.auth import Signer
+
+    key = bytes(range(32))
+    scn = load_scenario("figure8", {"rig": isolated_rig(tmp_path.name)})
+    b = ViewBridge(scn, port=0, auth_key=key, max_rate=1.0).start()
+    c = RawClient("127.0.0.1", b.port)
+    nav = "hil/auv1/plant/nav"
+    try:
+        c.subscribe([c.channels()[nav]])
+        wait_for(lambda: b._clients, 20.0, "the client subscribed")
+        good, bad = Signer(key), Signer(bytes(32))
+        t0 = time.monotonic()
+        for signer in (bad, good):
+            for k in range(50):
+                s = _Sample(nav, _nav(k))
+                s.attachment = _Payload(signer.sign(nav, s.payload.b))
+                b._on_sample(s)
+        span = time.monotonic() - t0
+        wait_for(lambda: b.counters.get(f"decimated.{nav}", 0) + b.counters.get(
+            f"sent.{nav}", 0) == 50, 20.0, "the rig's 50 taken")
+        cnt = b.diag_message()["counters"]
+        assert cnt["foreign.plant/nav"] == 50
+        assert BURST <= cnt[f"sent.{nav}"] <= BURST + span + 1 and cnt["rx.plant/nav"] == \
+            cnt[f"sent.{nav}"]
+    finally:
+        c.close()
+        b.close()
+
+
 @pytest.mark.parametrize("argv, says", [
     (["view", "--max-rate", "-1"], "--max-rate must be >= 0"),
     (["view", "--max-rate", "nan"], "--max-rate must be >= 0"),

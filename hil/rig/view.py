@@ -33,7 +33,7 @@ was and says why on ``/log`` and in the client's status bar. ``read_only`` (the 
 profile's read-only users) refuses every set with that reason; values then come from the
 parameter events the view sees.
 
-It never slows the rig: the Zenoh callbacks only hand the raw sample to a bounded queue (a full
+It never blocks the rig: the Zenoh callbacks only hand the raw sample to a bounded queue (a full
 queue drops and counts, ``drop.queue``); one worker thread takes what arrived every
 ``BATCH_S`` (one wake-up for many messages, not one each), decodes, encodes and logs to the
 SDK, which never blocks either: each client has its own outbox of ``BACKLOG`` messages, the
@@ -73,8 +73,7 @@ from hil.transport.session import undeclare_all
 from hil.transport.topics import NODES, TOPICS, alive_key
 
 __all__ = ["ViewBridge", "ViewError", "CHANNELS", "DEFAULT_PORT", "MAX_RATE", "QUEUE_MAX",
-           "BACKLOG",
-           "channel_topics", "param_name", "split_param_name"]
+           "BACKLOG", "channel_topics", "param_name", "split_param_name"]
 
 QUEUE_MAX = 4096  # samples between the Zenoh callbacks and the worker; beyond: dropped, counted
 BATCH_S = 0.01  # s between two turns of the worker (it takes everything that arrived)
@@ -532,11 +531,12 @@ class ViewBridge:
     def _handle(self, t: Any, payload: bytes, mac: bytes | None, now: float) -> None:
         key = t.key(self.vehicle)
         label = f"{t.node}/{t.name}"
-        thin = t.name in THINNED and self.max_rate > 0
-        if thin and not self._throttle.allow(key, now):
+        genuine = self.signer is None or self._genuine(key, payload, mac)
+        thin = genuine and t.name in THINNED and self.max_rate > 0
+        if thin and not self._throttle.allow(key, now):  # (forgeries spend no rig's share)
             self.count(f"decimated.{key}")  # left out before decoding: nothing needs it
             return
-        if self.signer is not None and not self._genuine(key, payload, mac):
+        if not genuine:
             self.count(f"foreign.{label}")
             msg = self.decoder(f"foreign/{label}", t.message, payload)
             if msg is not None:
