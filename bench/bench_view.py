@@ -46,10 +46,6 @@ from hil.testing import as_sets, isolated_rig, reserve_ports  # noqa: E402
 LAYOUT = ROOT / "docs" / "foxglove-layout.json"
 
 
-def _view_port() -> int:
-    return reserve_ports(1)
-
-
 def _steal() -> int:
     """The machine's CPU steal so far (clock ticks, /proc/stat): time a shared host gave to
     others while this VM wanted to run."""
@@ -155,7 +151,7 @@ def run(out: Path, clock: str, duration: float, client: str | None, view: bool,
         stall_s: float | None = None) -> dict:
     """One `hil launch`: ``view`` with --view; ``client`` None / "layout" / "all"; a client
     that stalls ``stall_s`` s (then leaves) instead of reading."""
-    port = _view_port() if view else None
+    port = reserve_ports() if view else None
     steal0 = _steal()
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = _launch(out, clock, duration, port)

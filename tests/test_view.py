@@ -43,12 +43,6 @@ JS = ROOT / "tests" / "js"
 LAYOUT = ROOT / "docs" / "foxglove-layout.json"
 
 
-def _view_port() -> int:
-    """A port for hil view that no rig's Zenoh ports overlap: blocks of 4 never overlap each
-    other (hil.testing.reserve_ports), a block of 1 may fall inside one of 4."""
-    return reserve_ports(4)
-
-
 class _Payload:
     def __init__(self, b: bytes) -> None:
         self.b = b
@@ -255,7 +249,7 @@ def test_hil_launch_gives_the_view_its_max_rate(tmp_path):
     """`hil launch --view PORT --view-max-rate 5`: the view it starts thins to 5 a second (its
     last diag says so, and what it left out for a subscribed client is counted)."""
     rig = isolated_rig(tmp_path.name)
-    port = _view_port()
+    port = reserve_ports()
     run = tmp_path / "run"
     proc = subprocess.Popen(
         [sys.executable, "-m", "hil", "launch", "figure8", "--clock", "lockstep", "--duration",
@@ -554,7 +548,7 @@ def test_reference_client_watches_and_tunes_a_live_rig(tmp_path, procs):
     from hil.rig.recorder import read_mcap
 
     rig = isolated_rig(tmp_path.name)
-    port = _view_port()
+    port = reserve_ports()
     run = tmp_path / "run"
     proc = procs.hil("launch", "figure8", "--clock", "wall", "--duration", "300", "--quiet",
                      "--no-plots", "--out", str(run), "--view", str(port),
@@ -650,7 +644,7 @@ def test_secure_viewer_credentials_make_the_panel_read_only(tmp_path, procs):
     procs.hil("launch", "figure8", "--clock", "wall", "--duration", "300", "--quiet",
               "--no-plots", "--out", str(run), *sets, log=tmp_path / "launch.out")
     wait_for(lambda: (run / "scenario.toml").exists(), 60.0, "the run to start")
-    port = _view_port()
+    port = reserve_ports()
     view = procs.hil("view", str(run / "scenario.toml"), "--port", str(port), "--credentials",
                      str(sec / "viewer.credentials"), *sets, stdout=subprocess.PIPE,
                      stderr=subprocess.PIPE, text=True, env=dict(os.environ,

@@ -45,11 +45,16 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 def bus_config_from_args(args: argparse.Namespace) -> BusConfig:
     """The :class:`BusConfig` of ``--bus`` options (later ones win)."""
+    return BusConfig.from_dict(_bus_overrides(args))
+
+
+def _bus_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    """``--bus`` options as BusConfig keys (later ones win; ``options.KEY`` nested)."""
     try:
         over = dict(parse_assignments(getattr(args, "bus", None) or [], "--bus"))
     except OptionError as e:
         raise BusConfigError(str(e)) from None
-    return BusConfig.from_dict(_nest_options(over))
+    return _nest_options(over)
 
 
 def _describe(cfg: BusConfig) -> str:
@@ -308,11 +313,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
     from hil.transport.can.bus import open_bus
 
     scn = load_scenario(args.scenario, parse_overrides(args.set or []))
-    try:
-        over = dict(parse_assignments(args.bus or [], "--bus"))
-    except OptionError as e:
-        raise BusConfigError(str(e)) from None
-    cfg = BusConfig.from_dict({**dict(scn.rig.can), **_nest_options(over), "pace": False})
+    cfg = BusConfig.from_dict({**dict(scn.rig.can), **_bus_overrides(args), "pace": False})
     profile = protocol_profile(scn)
     out: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel,
                            "bitrate": cfg.bitrate, "options": dict(cfg.options),

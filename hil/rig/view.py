@@ -237,7 +237,6 @@ class ViewBridge:
         self._alive: dict[str, bool] = {}
         self._hung: set[str] = set()
         self._states: dict[str, str] = {}
-        self._limits: dict[str, tuple[str, ...]] = {}
         self._stale = False
         self._events: deque = deque()  # times of the last /log lines (rate limit)
         self._trail: deque = deque(maxlen=TRAIL_POINTS)
@@ -628,21 +627,23 @@ class ViewBridge:
                 return None
         return self._desired[1]
 
-    def _on_applied(self, node: str, msg: dict[str, Any], now: float) -> None:
+    @staticmethod
+    def _limit_names(flags: Any) -> tuple[str, ...]:
         from drivers.limits import Limit
 
+        try:
+            return tuple(Limit(int(flags)).names())
+        except Exception:
+            return ("flags " + str(flags),)
+
+    def _on_applied(self, node: str, msg: dict[str, Any], now: float) -> None:
         for axis, f in (("n", "lim_n"), ("delta_s", "lim_s"), ("delta_r", "lim_r")):
-            raw = msg[f]
-            if raw == self._lim_raw.get(axis, 0):
+            raw, was = msg[f], self._lim_raw.get(axis, 0)
+            if raw == was:
                 continue  # the flags as before (most steps: none): nothing to tell
             self._lim_raw[axis] = raw
-            try:
-                names = tuple(Limit(int(msg[f])).names())
-            except Exception:
-                names = ("flags " + str(msg[f]),)
-            was = self._limits.get(axis, ())
-            self._limits[axis] = names
-            if names and names != was:
+            names = self._limit_names(raw)
+            if names and names != self._limit_names(was):
                 self.count("events.limit_hits")
                 self._event("driver", "warning", f"limit hit on {axis}: {', '.join(names)} "
                             f"(command {msg['k']}, sent {msg[axis]:.4g})")

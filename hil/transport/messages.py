@@ -196,8 +196,8 @@ def encode(name: str, values: Mapping[str, Any] | None = None, /, **kw: Any) -> 
 
 
 def _check(mt: MessageType, f: Field, v: Any) -> Any:
-    if type(v) is float and f.kind == "f" or type(v) is int and f.kind == "i":
-        return v  # the common case, decided at once (every node decodes every input)
+    if type(v) is int and f.kind == "i":
+        return v  # the common case, decided at once (a float field: in decode itself)
     ok = _TYPES[f.kind]
     if f.kind in "fFi" and isinstance(v, bool):
         raise MessageError(f"{mt.name}.{f.name}: expected a number, got a bool")

@@ -185,6 +185,15 @@ def _age(stamp: float) -> float:
     return age if 0.0 <= age <= AGE_MAX else 0.0
 
 
+def _wall_stamp(stamp: float) -> tuple[float, float | None]:
+    """(age, stamp) of a receive timestamp on the Unix clock: the age as :func:`_age`, the
+    stamp None when it is no time (0) or more than AGE_MAX from now (a clock step)."""
+    age = _age(stamp)
+    if age > 0.0 or stamp > 0.0 and abs(time.time() - stamp) <= AGE_MAX:
+        return age, stamp
+    return age, None
+
+
 # errno of a socket whose interface is down (or was, and told the socket once) or gone: a
 # CAN link that may come back, not a broken bus
 LINK_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
@@ -260,9 +269,7 @@ class _PythonCanBackend(Backend):
             elif not (msg.is_remote_frame or msg.is_fd):
                 stamp = float(msg.timestamp or 0.0)
                 if self._wall:
-                    age = _age(stamp)
-                    self.last_stamp = stamp if age > 0.0 or stamp > 0.0 and \
-                        abs(time.time() - stamp) <= AGE_MAX else None
+                    age, self.last_stamp = _wall_stamp(stamp)
                 else:
                     age = 0.0
                     self.last_stamp = self._clock.to_unix(stamp)
@@ -349,10 +356,7 @@ class _UdpBackend(Backend):
                     if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS \
                             and len(data) >= 16:
                         sec, ns = struct.unpack_from("qq", data)
-                        stamp = sec + ns * 1e-9
-                        age = _age(stamp)
-                        if age == 0.0 and abs(time.time() - stamp) > AGE_MAX:
-                            stamp = None
+                        age, stamp = _wall_stamp(sec + ns * 1e-9)
             else:
                 payload, sender = rx.recvfrom(4096)
             if not (self._own and sender[1] == self._own_port):
