@@ -33,6 +33,7 @@ from hil.rig.view import (
 from hil.scenario.loader import load_scenario
 from hil.testing import as_sets, isolated_rig, reserve_ports, wait_for
 from hil.transport.messages import MESSAGES, encode
+from hil.transport.participant import Participant
 from hil.transport.topics import TOPICS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -334,6 +335,84 @@ def test_a_client_that_stops_reading_is_counted_and_slows_nothing(bridge):
     diag = bridge.diag_message()
     assert diag["counters"]["clients.outbox_full"] >= 1
     assert diag["counters"]["rx.plant/nav"] == k
+
+
+def _truth(k: int) -> dict:
+    vals = {f.name: 0.0 for f in MESSAGES["truth"].fields}
+    vals.update(k=k, t=k * 0.1, x=float(k))
+    return vals
+
+
+def test_the_topics_of_every_step_are_received_only_while_a_client_needs_them(tmp_path):
+    """Against a real Zenoh publisher (the test plays the plant): with no client the bridge
+    subscribes to the clock, not to nav or truth; a client on /scene makes it subscribe to
+    truth (the pose) and receive it, not nav; /log adds nav (the hang rule's input); when the
+    client leaves, both subscriptions go."""
+    scn = load_scenario("figure8", {"rig": isolated_rig(tmp_path.name)})
+    with Participant("plant", scn.rig) as plant:
+        b = ViewBridge(scn, port=0, run_dir=tmp_path, max_rate=0).start()
+        c = None
+        try:
+            def watched(name: str) -> bool:
+                return plant.publisher("plant", name).matching_status.matching
+
+            wait_for(lambda: watched("clock"), 20.0, "the view to subscribe to the clock")
+            wait_for(lambda: plant.publish("clock", {"k": 1, "t": 0.1, "dt": 0.1, "stop": False}) or
+                     b.decoder.ok.get("plant/clock"), 20.0, "a clock tick received", poll=0.1)
+            assert not watched("truth") and not watched("nav")
+            assert b.diag_message()["stats"]["subscriptions.on_demand"] == 0
+            c = RawClient("127.0.0.1", b.port)
+            chans = c.channels()
+            c.subscribe([chans["/scene"]])
+            wait_for(lambda: watched("truth"), 20.0, "truth subscribed for the scene")
+            assert not watched("nav")
+            wait_for(lambda: plant.publish("truth", _truth(2)) or
+                     b.decoder.ok.get("plant/truth"), 20.0, "a truth received", poll=0.1)
+            c.subscribe([chans["/log"]])
+            wait_for(lambda: watched("nav"), 20.0, "nav subscribed for /log")
+            c.close()
+            c = None
+            wait_for(lambda: not watched("nav") and not watched("truth"), 20.0,
+                     "both left when the client did")
+            assert watched("clock")
+            assert b.diag_message()["stats"]["subscriptions.on_demand"] == 0
+        finally:
+            if c is not None:
+                c.close()
+            b.close()
+
+
+def test_a_hang_is_judged_only_on_topics_subscribed(bridge):
+    """The controller's command silent while nav flows is a hang only while the bridge is
+    subscribed to both (a topic nobody watches is not silent, just not received)."""
+    b = bridge
+    b.stop.set()  # the worker ends: this test turns the hang check by hand
+    for th in b._threads:
+        th.join(timeout=5.0)
+    now = time.monotonic()
+    b.started, b._alive["controller"] = True, True
+    b._last_seen.update({"controller/command": now - 30.0, "plant/nav": now - 0.01})
+    b._check_hangs(now)
+    assert b.counters.get("events.node_hung", 0) == 0  # neither is subscribed
+    b._watched |= {"controller/command", "plant/nav"}
+    b._check_hangs(now)
+    assert b.counters["events.node_hung"] == 1 and "controller" in b._hung
+
+
+def test_nodes_leaving_after_the_runs_end_are_not_gone(bridge):
+    """A node whose liveliness goes before the plant's last tick is gone (an error, counted);
+    after it, it left with the run (the launcher stops the nodes when the plant is done)."""
+    b = bridge
+    b.stop.set()
+    for th in b._threads:
+        th.join(timeout=5.0)
+    for name in ("driver", "controller"):
+        b._handle_alive(name, True)
+    b._handle_alive("driver", False)
+    assert b.counters["events.node_gone"] == 1
+    b._on_clock("plant", {"t": 30.0, "k": 300, "stop": True}, time.monotonic())
+    b._handle_alive("controller", False)
+    assert b.counters["events.node_gone"] == 1
 
 
 def test_a_can_link_event_is_a_log_line(bridge):

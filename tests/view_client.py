@@ -16,6 +16,7 @@ from typing import Any
 class RawClient:
     def __init__(self, host: str, port: int, subprotocol: str = "foxglove.sdk.v1",
                  rcvbuf: int | None = None, timeout: float = 10.0) -> None:
+        self._next_sub = 1  # the next subscription id (the protocol refuses one in use)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         if rcvbuf is not None:  # before connect: the window the server may fill
             self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
@@ -94,8 +95,12 @@ class RawClient:
         return {c["topic"]: c["id"] for c in self.recv_json_until("advertise", timeout)["channels"]}
 
     def subscribe(self, channel_ids: list[int]) -> None:
+        """Subscribe to ``channel_ids``, each with a subscription id of its own (unique over
+        this client's calls: the protocol refuses an id already in use)."""
+        first = self._next_sub
+        self._next_sub = first + len(channel_ids)
         self.send_json({"op": "subscribe", "subscriptions": [
-            {"id": i + 1, "channelId": c} for i, c in enumerate(channel_ids)]})
+            {"id": first + i, "channelId": c} for i, c in enumerate(channel_ids)]})
 
     def close(self) -> None:
         try:

@@ -46,6 +46,12 @@ one. Every message the events on /log need is decoded (clock, applied, feedback,
 parameter sets...); nav, truth and command beyond the rate are left out before decoding
 (``THINNED``: the scene, the trail and the time take a sample now and then; the trail's points
 are then further apart). ``max_rate`` 0 takes and sends every message.
+
+What nobody watches is not received: the topics of every step but the clock (``ON_DEMAND``:
+nav, truth, command, applied, feedback) are subscribed only while a client's subscriptions
+need them (their own channel; /scene or /tf: truth and command; /log: all five, for limit
+hits, stale feedback and hangs), so a view without a client costs a lockstep run the clock's
+one message a step. A hang is judged only on topics subscribed, from their first message.
 """
 
 from __future__ import annotations
@@ -83,6 +89,12 @@ BURST = 10  # messages a channel may send at once above max_rate (jitter of a wa
 # before decoding. The others are decoded whole (the events on /log: the clock's last tick,
 # limit hits, stale feedback, states, parameter sets...), their channels thinned on sending.
 THINNED = frozenset({"nav", "truth", "command"})
+# topics of every step that the view subscribes to only while a client asks for something that
+# needs them (their channel; /scene or /tf: truth and command; /log: all, for limit hits,
+# stale feedback and hangs): a view nobody watches costs a lockstep run one message a step,
+# the plant's clock (the time, the run's end), plus the low-rate topics
+ON_DEMAND = frozenset({"nav", "truth", "command", "applied", "feedback"})
+FOR_SCENE = frozenset({"truth", "command"})  # the pose, the trail and the desired point
 BACKLOG = 256  # messages the SDK holds for a client that does not read (then drops the oldest)
 SCENE_HZ = 10.0  # wall-clock rate of the scene and trail updates at most
 TF_HZ = 50.0  # wall-clock rate of the vehicle's transform at most
@@ -92,7 +104,7 @@ TRAIL_POINTS = 1200  # vehicle positions in the trail (bounded)
 TRAIL_STEP_M = 0.25  # a trail point every this many metres of travel
 EVENTS_PER_S = 20  # /log lines a second at most (a flood is counted, not echoed)
 DIAG_PERIOD = 1.0  # s between two /view/diag messages
-HANG_CHECK_S = 0.25  # s between two looks for a hung node
+HANG_CHECK_S = 0.25  # s between two looks for a hung node (and at what clients watch)
 PARAM_TIMEOUT = 3.0  # s for a node's parameter service to answer
 
 # the view's own channels (besides one per registry topic)
@@ -261,6 +273,12 @@ class ViewBridge:
         self.params: Any = None
         self._threads: list[threading.Thread] = []
         self._subs: list[Any] = []
+        # the per-step topics subscribed on demand (name -> Zenoh subscriber), what clients
+        # watch changed (the SDK's listener says so; the worker also looks every HANG_CHECK_S)
+        self._demand_subs: dict[str, Any] = {}
+        self._demand = {t.name: t for t in TOPICS if t.name in ON_DEMAND}
+        self._demand_dirty = False
+        self._watched = {f"{t.node}/{t.name}" for t in TOPICS if t.name not in ON_DEMAND}
         self._outbox_handler: _OutboxCounter | None = None
 
     # -- counters ----------------------------------------------------------------------------
@@ -319,8 +337,8 @@ class ViewBridge:
         self.node = Participant("view", connect_only(self.rig), listen=False)
         try:
             self.params = ParamClient(self.rig, timeout=PARAM_TIMEOUT, who=self.who_base)
-            self._subs.append(self.node.session.declare_subscriber(
-                f"hil/{self.vehicle}/**", self._on_sample))
+            for expr in self._always_keys():
+                self._subs.append(self.node.session.declare_subscriber(expr, self._on_sample))
             self._subs.append(self.node.session.liveliness().declare_subscriber(
                 alive_key(self.vehicle, "*"), self._on_alive, history=True))
             try:
@@ -387,8 +405,52 @@ class ViewBridge:
                 logging.getLogger(SOURCE_LOGGER).removeHandler(self._outbox_handler)
                 self._outbox_handler = None
 
+    def _always_keys(self) -> list[str]:
+        """The key expressions subscribed for the bridge's whole life: every registry topic
+        not on demand, one expression per topic name (``hil/<vehicle>/*/diag``...)."""
+        names = sorted({t.name for t in TOPICS if t.name not in ON_DEMAND})
+        return [f"hil/{self.vehicle}/*/{n}" for n in names]
+
+    def _wanted(self) -> set[str]:
+        """The on-demand topics what the clients subscribed to needs now."""
+        want = {n for n, t in self._demand.items()
+                if self.channels[t.key(self.vehicle)].has_sinks()}
+        if self.scene_ch.has_sinks() or self.tf_ch.has_sinks():
+            want |= FOR_SCENE
+        if self.log_ch.has_sinks():
+            want |= ON_DEMAND  # limit hits, stale feedback, hangs
+        return want
+
+    def _update_subscriptions(self) -> None:
+        """Subscribe to the on-demand topics that are wanted, and leave those no longer
+        wanted (the worker's thread: Zenoh's own callbacks never declare). A topic's silence
+        is judged only while it is subscribed, from its first message after."""
+        self._demand_dirty = False
+        want = self._wanted()
+        for name, t in self._demand.items():
+            label = f"{t.node}/{t.name}"
+            sub = self._demand_subs.get(name)
+            if name in want and sub is None:
+                self._last_seen.pop(label, None)
+                if name == "applied":  # the flags and staleness as from now
+                    self._lim_raw = {}
+                elif name == "feedback":
+                    self._stale = False
+                self._demand_subs[name] = self.node.session.declare_subscriber(
+                    t.key(self.vehicle), self._on_sample)
+                self._watched.add(label)
+                self.count("subscriptions.declared")
+            elif name not in want and sub is not None:
+                undeclare_all([self._demand_subs.pop(name)])
+                self._watched.discard(label)
+                self._last_seen.pop(label, None)
+        with self._lock:
+            self.stats["subscriptions.on_demand"] = float(len(self._demand_subs))
+
     def _close_sessions(self) -> None:
         undeclare_all(self._subs)
+        undeclare_all(list(self._demand_subs.values()))
+        self._demand_subs.clear()
         for c in (self.params, self.node):
             if c is not None:
                 try:
@@ -499,8 +561,9 @@ class ViewBridge:
                     self.count("worker_errors")
             now = time.monotonic()
             try:
-                if now >= next_hang:
+                if now >= next_hang or self._demand_dirty:
                     next_hang = now + HANG_CHECK_S
+                    self._update_subscriptions()
                     self._check_hangs(now)
                 if now >= self._static_due:
                     self._static_due = now + STATIC_EVERY_S
@@ -711,8 +774,9 @@ class ViewBridge:
         if up and not was:
             self._event(name, "info", f"{name} is up")
         elif not up and was:
-            if name == "plant" and self.ended:
-                self._event(name, "info", "plant finished the run")
+            if self.ended:  # the plant's last tick was seen: the run is over
+                self._event(name, "info", "plant finished the run" if name == "plant" else
+                            f"{name} left after the run's end")
             else:
                 self.count("events.node_gone")
                 self._event(name, "error", f"{name} is gone: its liveliness token was lost "
@@ -736,6 +800,8 @@ class ViewBridge:
             last = self._last_seen.get(out_t)
             if last is None or not self._alive.get(name, False):
                 continue
+            if out_t not in self._watched or (in_t is not None and in_t not in self._watched):
+                continue  # (not subscribed: nobody watches /log)
             silent = now - last
             fed = in_t is None or (in_t in self._last_seen and
                                    now - self._last_seen[in_t] < self._limit(in_t))
@@ -1053,6 +1119,7 @@ class ViewBridge:
                 self._clients.pop(client_id, None)
             if up and channel in (SCENE_TOPIC, TF_TOPIC):
                 self._static_due = 0.0  # the path and the display frame at once
+        self._demand_dirty = True  # the worker looks at what is wanted now
 
 
 def _ignore(node: str, msg: dict[str, Any], now: float) -> None:
