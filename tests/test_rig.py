@@ -49,6 +49,9 @@ def test_lockstep_rig_matches_sim_and_reruns_identically(tmp_path):
                 "driver/applied", "driver/feedback"):
         assert topics.get(f"hil/{v}/{key}", 0) >= 300, key
     assert topics.get("/can", 0) > 300 * 6
+    # every message was the rig's own, once: none refused as a forgery or a replay (a node's
+    # final diag identical to its last one used to be sent twice: the same MAC, a "replay")
+    assert not a.summary["foreign_samples"] and not [t for t in topics if "foreign" in t]
 
 
 def test_a_waiting_reference_runs_the_same_in_the_rig_as_in_sim(tmp_path):

@@ -76,6 +76,7 @@ class RigNode(abc.ABC):
         # started by a supervisor (hil launch): stop when it is gone, whatever killed it
         self.supervisor_pid = int(os.environ.get(SUPERVISOR_ENV, "0") or 0)
         self.supervisor_lost = False
+        self._diag_sent: dict[str, Any] | None = None  # the last diag published
 
     # -- the hooks ----------------------------------------------------------------------
     def configure(self) -> None:
@@ -160,6 +161,10 @@ class RigNode(abc.ABC):
                     json.dumps(json_safe({**msg, **self.final_extra()}), indent=1) + "\n")
             except OSError:  # a full disk must not fail the node's shutdown
                 msg["counters"]["diag.write_errors"] = 1.0
+        if msg == self._diag_sent:
+            return  # nothing new (the final one of a node idle since): the same bytes again
+            # would carry the same MAC, and every subscriber would refuse them as a replay
+        self._diag_sent = msg
         self.node.publish("diag", msg)
 
     # -- the lifecycle ----------------------------------------------------------------------
