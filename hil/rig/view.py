@@ -43,9 +43,11 @@ oldest dropped when a client does not read (the SDK reports that once per client
 the fastest, is 50 Hz), so only a run faster than real time (lockstep) is thinned for the
 viewer — what was left out is counted (``decimated.<channel>``) and ``run.mcap`` has every
 one. Every message the events on /log need is decoded (clock, applied, feedback, the states,
-parameter sets...); nav, truth and command beyond the rate are left out before decoding
-(``THINNED``: the scene, the trail and the time take a sample now and then; the trail's points
-are then further apart). ``max_rate`` 0 takes and sends every message.
+parameter sets...); nav, truth and command beyond the rate are left out unread, their MAC
+not checked, nor decoded (``THINNED``: the scene, the trail and the time take a sample now and
+then; the trail's points are then further apart; a forgery among them is the recorder's to
+count). A forgery never takes a share of the rate. ``max_rate`` 0 takes and sends every
+message.
 
 What nobody watches is not received: the topics of every step but the clock (``ON_DEMAND``:
 nav, truth, command, applied, feedback) are subscribed only while a client's subscriptions
@@ -171,6 +173,13 @@ class _Throttle:
         self.hz = float(hz)
         self._buckets: dict[Any, list[float]] = {}  # key -> [tokens, time]
 
+    def ready(self, key: Any, now: float) -> bool:
+        """Whether :meth:`allow` would let a message through now (takes nothing)."""
+        if self.hz <= 0:
+            return True
+        b = self._buckets.get(key)
+        return b is None or b[0] + (now - b[1]) * self.hz >= 1.0
+
     def allow(self, key: Any, now: float) -> bool:
         if self.hz <= 0:
             return True
@@ -185,6 +194,23 @@ class _Throttle:
             return True
         b[0] = tokens
         return False
+
+
+class _Route:
+    """What the worker needs of one registry topic, made once (not per message)."""
+
+    __slots__ = ("topic", "key", "label", "message", "thin", "stamped", "handler", "sent",
+                 "decimated", "foreign", "foreign_label")
+
+    def __init__(self, bridge: "ViewBridge", t: Any) -> None:
+        self.topic, self.message = t, t.message
+        self.key = t.key(bridge.vehicle)
+        self.label = f"{t.node}/{t.name}"
+        self.thin = t.name in THINNED and bridge.max_rate > 0
+        self.stamped = t.rate_hz > 0 and t.name != "diag"  # its t is the simulated time
+        self.handler = getattr(bridge, f"_on_{t.name}", _ignore)
+        self.sent, self.decimated = f"sent.{self.key}", f"decimated.{self.key}"
+        self.foreign, self.foreign_label = f"foreign.{self.label}", f"foreign/{self.label}"
 
 
 class _OutboxCounter(logging.Handler):
@@ -238,6 +264,7 @@ class ViewBridge:
         self.state = "init"
         self.decoder = TopicDecoder()
         self.by_key = {t.key(self.vehicle): t for t in TOPICS}
+        self._routes: dict[Any, _Route] = {}  # topic -> what the worker needs of it
         self.signer = Signer(auth_key) if auth_key else None
         self._guards: dict[str, ReplayGuard] = {}
         self.who_base = default_who()
@@ -591,37 +618,39 @@ class ViewBridge:
         return max(0, int(round(t * 1e9))) if math.isfinite(t) else 0
 
     def _handle(self, t: Any, payload: bytes, mac: bytes | None, now: float) -> None:
-        key = t.key(self.vehicle)
-        label = f"{t.node}/{t.name}"
-        genuine = self.signer is None or self._genuine(key, payload, mac)
-        thin = genuine and t.name in THINNED and self.max_rate > 0
-        if thin and not self._throttle.allow(key, now):  # (forgeries spend no rig's share)
-            self.count(f"decimated.{key}")  # left out before decoding: nothing needs it
+        r = self._routes.get(t)
+        if r is None:
+            r = self._routes[t] = _Route(self, t)
+        key = r.key
+        if r.thin and not self._throttle.ready(key, now):
+            self.count(r.decimated)  # beyond the rate: left out unread (nothing needs it)
             return
-        if not genuine:
-            self.count(f"foreign.{label}")
-            msg = self.decoder(f"foreign/{label}", t.message, payload)
+        if self.signer is not None and not self._genuine(key, payload, mac):
+            self.count(r.foreign)  # (before the rate's share is taken: forgeries take none)
+            msg = self.decoder(r.foreign_label, r.message, payload)
             if msg is not None:
-                self._event(t.node, "warning", f"a message on {label} not signed by the rig "
-                            f"(or a replay): shown on foreign/{key}")
-                self._log_foreign(key, t.message, msg)
+                self._event(t.node, "warning", f"a message on {r.label} not signed by the "
+                            f"rig (or a replay): shown on foreign/{key}")
+                self._log_foreign(key, r.message, msg)
             return
-        msg = self.decoder(label, t.message, payload)
+        if r.thin:
+            self._throttle.allow(key, now)
+        msg = self.decoder(r.label, r.message, payload)
         if msg is None:
             return
-        self._last_seen[label] = now
+        self._last_seen[r.label] = now
         ts = msg.get("t")
-        stamped = t.rate_hz > 0 and t.name != "diag" and _finite(ts)
+        stamped = r.stamped and _finite(ts)
         if stamped:
             self.t_sim = float(ts)
         ch = self.channels[key]
         if ch.has_sinks():
-            if thin or self._throttle.allow(key, now):
+            if r.thin or self._throttle.allow(key, now):
                 ch.log(to_json(msg), log_time=self._ns(float(ts) if stamped else self.t_sim))
-                self.count(f"sent.{key}")
+                self.count(r.sent)
             else:
-                self.count(f"decimated.{key}")
-        getattr(self, f"_on_{t.name}", _ignore)(t.node, msg, now)
+                self.count(r.decimated)
+        r.handler(t.node, msg, now)
 
     def _genuine(self, key: str, payload: bytes, mac: bytes | None) -> bool:
         assert self.signer is not None
