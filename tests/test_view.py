@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from pathlib import Path
 
 import pytest
@@ -413,6 +414,52 @@ def test_nodes_leaving_after_the_runs_end_are_not_gone(bridge):
     b._on_clock("plant", {"t": 30.0, "k": 300, "stop": True}, time.monotonic())
     b._handle_alive("controller", False)
     assert b.counters["events.node_gone"] == 1
+
+
+def test_the_trail_is_sent_when_it_grew_at_most_at_its_rate(bridge, monkeypatch):
+    """Every scene update poses the vehicle; the trail (up to 1,200 points, the costly part)
+    rides along only when it grew, at most TRAIL_HZ, and at once for a new subscriber."""
+    import foxglove.messages as fm
+
+    from hil.rig.view import TRAIL_HZ
+
+    # the SDK's messages keep their fields to themselves: the scene's entities as plain
+    # records, to look at what one update holds
+    monkeypatch.setattr(fm, "SceneEntity", lambda **kw: types.SimpleNamespace(**kw))
+    monkeypatch.setattr(fm, "LinePrimitive", lambda **kw: types.SimpleNamespace(**kw))
+    monkeypatch.setattr(fm, "SceneUpdate", lambda **kw: types.SimpleNamespace(**kw))
+    b = bridge
+    b.stop.set()
+    for th in b._threads:
+        th.join(timeout=5.0)
+    sent: list = []
+
+    class _Ch:
+        def has_sinks(self) -> bool:
+            return True
+
+        def log(self, update, log_time=None) -> None:
+            sent.append({e.id: e for e in update.entities})
+
+    b.scene_ch = _Ch()
+    msg = {f.name: 0.0 for f in MESSAGES["truth"].fields}
+    b._trail.extend([(0.0, 0.0, 0.0), (1.0, 0.0, 0.0)])
+    b._trail_n = 2
+
+    def scene(at: float) -> set:
+        b._publish_scene(msg, at)
+        return set(sent[-1])
+
+    assert scene(100.0) >= {"vehicle", "trail"}
+    assert "trail" not in scene(100.1)  # it did not grow
+    b._trail.append((2.0, 0.0, 0.0))
+    b._trail_n += 1
+    assert "trail" not in scene(100.2)  # it grew, but too soon
+    assert "trail" in scene(100.0 + 1.0 / TRAIL_HZ + 0.01)
+    assert len(sent[-1]["trail"].lines[0].points) == 3
+    b.client_seen(7, "/scene", True)  # someone new: the trail with the next scene
+    assert "trail" in scene(100.0 + 1.0 / TRAIL_HZ + 0.02)
+    assert all("vehicle" in s for s in sent)
 
 
 def test_a_can_link_event_is_a_log_line(bridge):

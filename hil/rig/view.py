@@ -98,7 +98,8 @@ THINNED = frozenset({"nav", "truth", "command"})
 ON_DEMAND = frozenset({"nav", "truth", "command", "applied", "feedback"})
 FOR_SCENE = frozenset({"truth", "command"})  # the pose, the trail and the desired point
 BACKLOG = 256  # messages the SDK holds for a client that does not read (then drops the oldest)
-SCENE_HZ = 10.0  # wall-clock rate of the scene and trail updates at most
+SCENE_HZ = 10.0  # wall-clock rate of the scene updates at most
+TRAIL_HZ = 2.0  # ... and of the trail in them (up to TRAIL_POINTS points: 1 ms to build)
 TF_HZ = 50.0  # wall-clock rate of the vehicle's transform at most
 TIME_HZ = 50.0  # wall-clock rate of the server-time broadcast at most
 STATIC_EVERY_S = 2.0  # the reference path and the display frame, again (late subscribers)
@@ -158,8 +159,9 @@ class _Rate:
     def __init__(self, hz: float) -> None:
         self.period, self.next = 1.0 / hz, 0.0
 
-    def due(self, now: float) -> bool:
-        if now < self.next:
+    def due(self, now: float, force: bool = False) -> bool:
+        """Whether one is due now (``force``: it is, whatever the rate); the next from now."""
+        if now < self.next and not force:
             return False
         self.next = now + self.period
         return True
@@ -284,6 +286,9 @@ class ViewBridge:
         self._desired: tuple[float, tuple[float, float, float]] | None = None  # (t_ref, point)
         self._lim_raw: dict[str, Any] = {}  # applied's last limit flags, per axis
         self._scene_rate, self._tf_rate = _Rate(SCENE_HZ), _Rate(TF_HZ)
+        self._trail_rate = _Rate(TRAIL_HZ)
+        self._trail_n = 0  # points ever added to the trail
+        self._trail_sent = -1  # ... when it was last sent (-1: send it with the next scene)
         self._time_rate = _Rate(TIME_HZ)
         self._static_due = 0.0
         # parameters: last values per node (gets and events), names clients subscribed to
@@ -696,10 +701,11 @@ class ViewBridge:
         p = (msg["x"], msg["y"], msg["z"])
         if not self._trail or math.dist(self._trail[-1], p) >= TRAIL_STEP_M:
             self._trail.append(p)
+            self._trail_n += 1
         if self._tf_rate.due(now) and self.tf_ch.has_sinks():
             self._publish_vehicle_tf(msg)
         if self._scene_rate.due(now) and self.scene_ch.has_sinks():
-            self._publish_scene(msg)
+            self._publish_scene(msg, now)
 
     def _on_command(self, node: str, msg: dict[str, Any], now: float) -> None:
         t_ref = msg.get("t_ref")
@@ -922,7 +928,10 @@ class ViewBridge:
             child_frame_id=VEHICLE_FRAME, translation=Vector3(x=msg["x"], y=msg["y"], z=msg["z"]),
             rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)), log_time=self._ns(msg["t"]))
 
-    def _publish_scene(self, msg: dict[str, Any]) -> None:
+    def _publish_scene(self, msg: dict[str, Any], now: float = 0.0) -> None:
+        """The scene: the vehicle, the desired point, the current; the trail (an entity of
+        its own, which a client keeps until it is replaced) only when it grew, at most
+        TRAIL_HZ."""
         from foxglove.messages import (
             ArrowPrimitive,
             Color,
@@ -992,7 +1001,9 @@ class ViewBridge:
                     color=Color(r=0.0, g=0.8, b=0.9, a=0.9)))
             entities.append(SceneEntity(timestamp=ts, frame_id=WORLD_FRAME, id="current",
                                         arrows=arrows))
-        if len(self._trail) >= 2:
+        if len(self._trail) >= 2 and self._trail_n != self._trail_sent and \
+                self._trail_rate.due(now, force=self._trail_sent < 0):
+            self._trail_sent = self._trail_n
             entities.append(SceneEntity(
                 timestamp=ts, frame_id=WORLD_FRAME, id="trail", lines=[LinePrimitive(
                     type=LinePrimitiveLineType.LineStrip, thickness=2.0, scale_invariant=True,
@@ -1148,6 +1159,7 @@ class ViewBridge:
                 self._clients.pop(client_id, None)
             if up and channel in (SCENE_TOPIC, TF_TOPIC):
                 self._static_due = 0.0  # the path and the display frame at once
+                self._trail_sent = -1  # and the trail with the next scene
         self._demand_dirty = True  # the worker looks at what is wanted now
 
 
