@@ -634,8 +634,9 @@ def test_driver_and_devices_as_processes_on_vcan0(tmp_path):
     def listen():
         while not stop.is_set():
             fr = bus.recv(0.05)
-            if fr is not None:
-                frames.append((time.monotonic(), fr))
+            if fr is not None:  # when it reached the socket (the kernel's stamp): the
+                # emulated guest may read it a third of a second later
+                frames.append((time.monotonic() - fr.age, fr))
 
     # The nodes are the shells `hil node devices|driver` runs, forked from this process after
     # it imported them: a fresh interpreter would spend ~30 s of the guest's emulated CPU on
