@@ -342,6 +342,68 @@ def test_neutral_after_loss_takes_the_clock_and_a_return_into_account(tmp_path):
 
 
 @pytest.mark.slow
+def test_parallel_runs_get_rigs_of_their_own_and_a_shared_bus_is_refused(tmp_path):
+    """``hil test -j``: each slot's Zenoh ports, CAN group and bus port differ from every other
+    slot's; a rig that cannot be copied (explicit Zenoh endpoints, a kernel bus) is a failed
+    file saying to run it with -j 1, not a run that shares the other runs' bus."""
+    from hil.campaign.runner import SLOT_PORTS, CampaignError, run_file, slot_overrides
+
+    rig = load_scenario("figure8", {"rig": {"zenoh_port": 7450}}).rig
+    overs = [slot_overrides(rig, k)["rig"] for k in range(3)]
+    assert [o["zenoh_port"] for o in overs] == [7450, 7450 + SLOT_PORTS, 7450 + 2 * SLOT_PORTS]
+    assert len({o["can"]["channel"] for o in overs}) == 3
+    assert all(o["can"]["channel"].startswith("ff01:") for o in overs)
+    assert len({o["can"]["port"] for o in overs}) == 3
+    for over, says in (({"can": {"interface": "socketcan", "channel": "vcan0"}}, "socketcan"),
+                       ({"zenoh": {"connect/endpoints": ["tcp/127.0.0.1:7450"]}},
+                        "connect/endpoints"),
+                       ({"zenoh_port": 65520}, "would listen on Zenoh port")):
+        bad = load_scenario("figure8", {"rig": over}).rig
+        with pytest.raises(CampaignError, match=says):
+            slot_overrides(bad, 1)
+    f = tmp_path / "on-vcan0.toml"
+    f.write_text('[run]\nname = "on-vcan0"\nmode = "launch"\nduration = 5.0\n'
+                 '[rig.can]\ninterface = "socketcan"\nchannel = "vcan0"\n')
+    r = run_file(f, tmp_path / "runs", slot=1)
+    assert not r.ok and "run it with -j 1" in r.error and not (tmp_path / "runs").exists()
+    r = subprocess.run([sys.executable, "-m", "hil", "test", str(f), "-j", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "-j/--jobs must be >= 1" in r.stderr
+
+
+def test_hil_test_j2_runs_two_launches_at_once_each_on_its_own_rig(tmp_path):
+    """``hil test -j 2`` on two launch files and a sim file: all pass, the two launches ran at
+    the same time (their run directories' spans overlap) on rigs of their own (Zenoh ports and
+    CAN groups differ in their scenario.toml), and the JUnit XML keeps the files' order."""
+    import json
+    import tomllib
+
+    files = [SHIPPED / n for n in ("driver-restarted.toml", "dvl-outage.toml",
+                                   "figure8-sim.toml")]
+    rig = isolated_rig(tmp_path.name)
+    junit = tmp_path / "junit.xml"
+    r = subprocess.run([sys.executable, "-m", "hil", "test", *map(str, files), "-j", "2",
+                        "--junit", str(junit), "--out", str(tmp_path / "runs"),
+                        *sum((["--set", s] for s in as_sets(rig)), [])],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "2 at a time" in r.stdout and "3 passed, 0 failed" in r.stdout
+    names = [c.get("name") for c in ET.parse(junit).getroot().iter("testcase")]
+    assert names == [f.stem for f in files]
+    spans, rigs = [], []
+    for name in ("driver-restarted", "dvl-outage"):
+        d = tmp_path / "runs" / name
+        spans.append(((d / "scenario.toml").stat().st_mtime,
+                      (d / "summary.json").stat().st_mtime))
+        raw = tomllib.loads((d / "scenario.toml").read_text())["rig"]
+        rigs.append((raw["zenoh_port"], raw["can"]["channel"], raw["can"]["port"]))
+        assert json.loads((d / "summary.json").read_text())["steps"]["command"] > 0
+    (a0, a1), (b0, b1) = spans
+    assert a0 < b1 and b0 < a1, spans  # at the same time
+    assert len({x[0] for x in rigs}) == 2 and len({x[1] for x in rigs}) == 2, rigs
+    assert {x[0] for x in rigs} <= {rig["zenoh_port"], rig["zenoh_port"] + 10}
+
+
 def test_hil_test_runs_the_shipped_failsafe_scenarios_and_writes_valid_junit(tmp_path):
     """The failsafe cases of docs/architecture.md as scenario files, each with its faults and
     expectations; all pass, the JUnit XML parses; the same run directory judged against a

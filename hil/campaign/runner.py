@@ -18,7 +18,8 @@ from typing import Any, Callable
 
 from hil.campaign.expect import Check, evaluate
 
-__all__ = ["CaseResult", "collect", "run_file", "write_junit", "CampaignError"]
+__all__ = ["CaseResult", "collect", "run_file", "run_all", "slot_overrides", "write_junit",
+           "CampaignError"]
 
 
 class CampaignError(ValueError):
@@ -61,18 +62,61 @@ def collect(paths: list[str]) -> list[Path]:
     return out
 
 
-def run_file(path: Path, out_dir: Path, overrides: dict[str, Any] | None = None) -> CaseResult:
-    """Run one scenario file and check it; never raises for the file's own problems."""
+def run_file(path: Path, out_dir: Path, overrides: dict[str, Any] | None = None,
+             slot: int | None = None) -> CaseResult:
+    """Run one scenario file and check it; never raises for the file's own problems.
+    ``slot`` k (``hil test -j``): a launch run of its own, on :func:`slot_overrides`."""
     from hil.scenario.loader import ScenarioError, load_scenario
 
     res = CaseResult(path, path.stem)
     t0 = time.monotonic()
     try:
         scn = load_scenario(path, overrides)
+        if slot is not None and scn.mode == "launch":
+            scn = load_scenario(path, _merged(overrides or {}, slot_overrides(scn.rig, slot)))
+    except CampaignError as e:
+        res.error = str(e)
+        return res
     except (ScenarioError, ValueError, OSError) as e:
         res.error = f"cannot load: {e}"
         return res
     return run_scenario(scn, out_dir / path.stem, res, t0)
+
+
+SLOT_PORTS = 10  # Zenoh ports between two parallel runs' bases (a rig listens on 4)
+
+
+def slot_overrides(rig: Any, slot: int) -> dict[str, Any]:
+    """``rig`` overrides that give parallel run ``slot`` (0, 1, ...) a rig of its own: its
+    Zenoh ports from ``rig.zenoh_port + SLOT_PORTS * slot``, a CAN group of its own and the
+    bus's port + ``slot``. A :class:`CampaignError` for a rig that cannot be copied: explicit
+    Zenoh endpoints, or a bus other than udp_multicast (a kernel or hardware bus is one for
+    every run on the machine)."""
+    from hil.transport.can.config import BusConfig, unique_udp_channel
+
+    zen = dict(rig.zenoh or {})
+    fixed = [k for k in ("connect/endpoints", "listen/endpoints") if k in zen]
+    if fixed or rig.zenoh_config:
+        raise CampaignError(f"hil test -j: a run with its own Zenoh endpoints "
+                            f"({', '.join(fixed) or 'rig.zenoh_config'}) cannot run beside "
+                            f"others; run it with -j 1")
+    bus = BusConfig.from_dict(dict(rig.can))
+    if bus.interface != "udp_multicast":
+        raise CampaignError(f"hil test -j: a run on a {bus.interface} bus ({bus.channel}) "
+                            f"shares it with every other run; run it with -j 1")
+    port = rig.zenoh_port + SLOT_PORTS * slot
+    if port > 65535 - 8:
+        raise CampaignError(f"hil test -j: slot {slot} would listen on Zenoh port {port}")
+    return {"rig": {"zenoh_port": port, "can": {"channel": unique_udp_channel(slot),
+                                                "port": bus.port + slot}}}
+
+
+def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
+            else v
+    return out
 
 
 def run_scenario(scn: Any, run_dir: Path, res: CaseResult, t0: float) -> CaseResult:
@@ -100,14 +144,55 @@ def run_scenario(scn: Any, run_dir: Path, res: CaseResult, t0: float) -> CaseRes
 
 
 def run_all(files: list[Path], out_dir: Path, overrides: dict[str, Any] | None = None,
-            on_result: Callable[[CaseResult], None] | None = None) -> list[CaseResult]:
-    out = []
-    for f in files:
-        r = run_file(f, out_dir, overrides)
-        out.append(r)
-        if on_result is not None:
-            on_result(r)
-    return out
+            on_result: Callable[[CaseResult], None] | None = None,
+            jobs: int = 1) -> list[CaseResult]:
+    """Every file's result, in the files' order; ``on_result`` as each one ends. ``jobs`` > 1:
+    that many at once, each in a worker process of its own with a rig of its own
+    (:func:`slot_overrides`; a worker keeps its slot from run to run)."""
+    if jobs < 1:
+        raise CampaignError(f"jobs must be >= 1, got {jobs}")
+    if jobs == 1 or len(files) < 2:
+        out = []
+        for f in files:
+            r = run_file(f, out_dir, overrides)
+            out.append(r)
+            if on_result is not None:
+                on_result(r)
+        return out
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no Zenoh thread forked
+    slots = ctx.Queue()
+    for k in range(jobs):
+        slots.put(k)
+    results: dict[int, CaseResult] = {}
+    with ProcessPoolExecutor(max_workers=min(jobs, len(files)), mp_context=ctx,
+                             initializer=_take_slot, initargs=(slots,)) as pool:
+        futs = {pool.submit(_run_in_slot, f, out_dir, overrides): i
+                for i, f in enumerate(files)}
+        for fut in as_completed(futs):
+            i = futs[fut]
+            try:
+                r = fut.result()
+            except Exception as e:  # the worker itself died: that file failed, saying so
+                r = CaseResult(files[i], files[i].stem, error=f"{type(e).__name__}: {e}")
+            results[i] = r
+            if on_result is not None:
+                on_result(r)
+    return [results[i] for i in range(len(files))]
+
+
+_SLOT: int | None = None  # this worker process's slot (hil test -j)
+
+
+def _take_slot(slots: Any) -> None:
+    global _SLOT
+    _SLOT = slots.get()
+
+
+def _run_in_slot(path: Path, out_dir: Path, overrides: dict[str, Any] | None) -> CaseResult:
+    return run_file(path, out_dir, overrides, slot=_SLOT)
 
 
 def row(r: CaseResult) -> str:

@@ -9,14 +9,19 @@ from typing import Any
 
 def cmd_test(args: argparse.Namespace) -> int:
     from hil.campaign.runner import collect, row, run_all, write_junit
-    from hil.cli.common import _rig_overrides
+    from hil.cli.common import UserError, _rig_overrides
     from hil.results.rundir import make_run_dir
 
+    if args.jobs < 1:
+        raise UserError(f"-j/--jobs must be >= 1, got {args.jobs}")
     files = collect(args.paths)
     out = make_run_dir("runs", "test", args.out)
     over = _rig_overrides(args) or None
-    print(f"hil test: {len(files)} scenario file(s), run directories in {out}", flush=True)
-    results = run_all(files, out, over, on_result=lambda r: print(row(r), flush=True))
+    print(f"hil test: {len(files)} scenario file(s)"
+          + (f", {args.jobs} at a time" if args.jobs > 1 else "")
+          + f", run directories in {out}", flush=True)
+    results = run_all(files, out, over, on_result=lambda r: print(row(r), flush=True),
+                      jobs=args.jobs)
     if args.junit:
         write_junit(results, args.junit)
     bad = [r for r in results if not r.ok]
@@ -39,6 +44,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                     "per file, exit 1 if any failed.")
     p.add_argument("paths", nargs="+", metavar="PATH")
     p.add_argument("--junit", metavar="FILE", help="write JUnit XML here")
+    p.add_argument("-j", "--jobs", type=int, default=1, metavar="N",
+                   help="run N files at once, each launch on a rig of its own (Zenoh ports "
+                        "from rig.zenoh_port + 10 x its slot, a CAN group of its own and the "
+                        "bus port + its slot; udp_multicast buses only); default 1")
     p.add_argument("--out", metavar="DIR", help="run directories under DIR "
                    "(default: runs/test-<UTC time>)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
