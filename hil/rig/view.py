@@ -928,7 +928,7 @@ class ViewBridge:
             child_frame_id=VEHICLE_FRAME, translation=Vector3(x=msg["x"], y=msg["y"], z=msg["z"]),
             rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)), log_time=self._ns(msg["t"]))
 
-    def _publish_scene(self, msg: dict[str, Any], now: float = 0.0) -> None:
+    def _publish_scene(self, msg: dict[str, Any], now: float) -> None:
         """The scene: the vehicle, the desired point, the current; the trail (an entity of
         its own, which a client keeps until it is replaced) only when it grew, at most
         TRAIL_HZ."""
