@@ -342,6 +342,61 @@ def test_neutral_after_loss_takes_the_clock_and_a_return_into_account(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_flood_subscribes_before_the_run_never_during_it():
+    """The injector's subscribers (a flood's source of genuine samples) are declared when it
+    is made, before the nodes start, and none while faults fire: in the launcher's session a
+    subscriber declared or undeclared mid-run, beside the recorder's wildcard one, loses a
+    rig message now and then (docs/environment.md, the Zenoh traps). The flood forges and
+    replays from the latest genuine sample, never from its own forgeries."""
+    import threading
+    import types
+
+    from hil.rig.faults import FaultInjector
+    from hil.scenario.faults import parse_faults
+    from hil.transport.auth import Signer
+    from hil.transport.messages import MESSAGES, encode
+
+    declared: list[str] = []
+    put: list[tuple[str, bytes, bytes | None]] = []
+    callbacks: dict[str, object] = {}
+
+    class _Session:
+        def declare_subscriber(self, key, cb):
+            declared.append(key)
+            callbacks[key] = cb
+            return types.SimpleNamespace(undeclare=lambda: declared.append("-" + key))
+
+        def put(self, key, payload, attachment=None, congestion_control=None):
+            put.append((key, payload, attachment))
+
+    rig = load_scenario("figure8", {"rig": {"clock": "wall"}}).rig
+    specs = parse_faults([{"t": 0.0, "kind": "flood", "key": "controller/command",
+                           "duration": 0.1, "rate": 50.0},
+                          {"t": 0.0, "kind": "flood", "key": "plant/nav", "duration": 0.1,
+                           "rate": 50.0}])
+    signer = Signer(bytes(range(32)))
+    inj = FaultInjector(specs, _Session(), rig, lambda n: None, lambda: 0.0,
+                        threading.Event(), signer=signer)
+    cmd_key = f"hil/{rig.vehicle}/controller/command"
+    assert sorted(declared) == sorted([cmd_key, f"hil/{rig.vehicle}/plant/nav"])
+    vals = {f.name: 0.0 for f in MESSAGES["command"].fields}
+    vals.update(k=7, status=0)
+    genuine = encode("command", vals)
+
+    def sample(payload, mac):
+        return types.SimpleNamespace(payload=types.SimpleNamespace(to_bytes=lambda: payload),
+                                     attachment=types.SimpleNamespace(to_bytes=lambda: mac))
+
+    callbacks[cmd_key](sample(genuine, signer.sign(cmd_key, genuine)))
+    callbacks[cmd_key](sample(b"forged", b"\x00" * 16))  # not the rig's: not a source
+    inj._fire(specs[0])
+    assert inj.errors == []
+    assert len(declared) == 2  # nothing declared, nothing undeclared while it fired
+    sent = [p for p in put if p[0] == cmd_key]
+    assert len(sent) == 5 and (genuine, signer.sign(cmd_key, genuine)) in \
+        [(p, a) for _, p, a in sent]  # the replays are the genuine sample, MAC and all
+
+
 def test_parallel_runs_get_rigs_of_their_own_and_a_shared_bus_is_refused(tmp_path):
     """``hil test -j``: each slot's Zenoh ports, CAN group and bus port differ from every other
     slot's; a rig that cannot be copied (explicit Zenoh endpoints, a kernel bus) is a failed

@@ -83,6 +83,23 @@ class FaultInjector:
         self.sent: list[dict[str, Any]] = []
         self._lock = threading.Lock()
         self._threads: list[threading.Thread] = []
+        # each flooded key's latest genuine sample (what a flood forges and replays from),
+        # subscribed now, before the rig runs, and kept until the session closes: a
+        # subscriber declared or undeclared mid-run in this session, beside the recorder's
+        # wildcard one, loses a message in flight to the recorder now and then (measured:
+        # docs/environment.md, the Zenoh traps)
+        self._latest: dict[str, tuple[bytes, bytes | None]] = {}
+        self._subs = [session.declare_subscriber(key, self._source(key)) for key in
+                      sorted({f"hil/{rig.vehicle}/{s.key}" for s in specs
+                              if s.kind == "flood"})]
+
+    def _source(self, key: str) -> Callable[[Any], None]:
+        def on(sample: Any) -> None:
+            att = sample.attachment
+            payload, mac = sample.payload.to_bytes(), None if att is None else att.to_bytes()
+            if self.signer is None or self.signer.verify(key, payload, mac):
+                self._latest[key] = (payload, mac)  # the rig's own, not a flood's forgeries
+        return on
 
     def run(self) -> None:
         """Until the run ends: each fault at its time (the plant's time, polled at 50 Hz)."""
@@ -193,40 +210,29 @@ class FaultInjector:
         node, name = spec.key.split("/")
         mt = MESSAGES[_message_of(node, name)]
         key = f"hil/{self.rig.vehicle}/{spec.key}"
-        last: list[tuple[bytes, bytes | None]] = []  # the key's latest genuine sample
+        end = time.monotonic() + 2.0  # one genuine message to forge from
+        while key not in self._latest and time.monotonic() < end and \
+                not self.done.wait(0.01):
+            pass
+        if key not in self._latest:
+            raise RuntimeError(f"flood: no genuine message on {spec.key} in 2 s")
+        rng = random.Random(f"{spec.t}:{spec.key}")
+        self._announce("flood", "", spec.describe())
 
-        def on(sample: Any) -> None:
-            att = sample.attachment
-            payload, mac = sample.payload.to_bytes(), None if att is None else att.to_bytes()
-            if self.signer is None or self.signer.verify(key, payload, mac):
-                last[:] = [(payload, mac)]  # the rig's own, not this flood's forgeries
+        def send(i: int) -> None:
+            payload, att = self._latest[key]
+            if i % 2:  # a replay, as it was
+                self._put(key, payload, att)
+                return
+            forged = decode(mt.name, payload)
+            if "k" in forged:
+                forged["k"] = int(forged["k"]) + FORGED_K_AHEAD
+            for ts in ("t_pub", "t_nav_pub"):
+                if ts in forged:
+                    forged[ts] = time.monotonic() - FORGED_AGE_S
+            self._put(key, encode(mt.name, forged), rng.randbytes(MAC_BYTES))
 
-        sub = self.session.declare_subscriber(key, on)
-        try:
-            end = time.monotonic() + 2.0  # one genuine message to forge from
-            while not last and time.monotonic() < end and not self.done.wait(0.01):
-                pass
-            if not last:
-                raise RuntimeError(f"flood: no genuine message on {spec.key} in 2 s")
-            rng = random.Random(f"{spec.t}:{spec.key}")
-            self._announce("flood", "", spec.describe())
-
-            def send(i: int) -> None:
-                payload, att = last[0]
-                if i % 2:  # a replay, as it was
-                    self._put(key, payload, att)
-                    return
-                forged = decode(mt.name, payload)
-                if "k" in forged:
-                    forged["k"] = int(forged["k"]) + FORGED_K_AHEAD
-                for ts in ("t_pub", "t_nav_pub"):
-                    if ts in forged:
-                        forged[ts] = time.monotonic() - FORGED_AGE_S
-                self._put(key, encode(mt.name, forged), rng.randbytes(MAC_BYTES))
-
-            self._paced(spec, send)
-        finally:
-            sub.undeclare()
+        self._paced(spec, send)
 
     def _garbage(self, spec: FaultSpec) -> None:
         node, name = spec.key.split("/")
