@@ -433,9 +433,13 @@ def test_hil_test_j2_runs_two_launches_at_once_each_on_its_own_rig(tmp_path):
     import json
     import tomllib
 
+    from hil.campaign.runner import SLOT_PORTS
+    from hil.testing import reserve_ports
+
     files = [SHIPPED / n for n in ("driver-restarted.toml", "dvl-outage.toml",
                                    "figure8-sim.toml")]
     rig = isolated_rig(tmp_path.name)
+    rig["zenoh_port"] = reserve_ports(SLOT_PORTS + 4)  # both slots' ports held for this test
     junit = tmp_path / "junit.xml"
     r = subprocess.run([sys.executable, "-m", "hil", "test", *map(str, files), "-j", "2",
                         "--junit", str(junit), "--out", str(tmp_path / "runs"),
@@ -456,7 +460,7 @@ def test_hil_test_j2_runs_two_launches_at_once_each_on_its_own_rig(tmp_path):
     (a0, a1), (b0, b1) = spans
     assert a0 < b1 and b0 < a1, spans  # at the same time
     assert len({x[0] for x in rigs}) == 2 and len({x[1] for x in rigs}) == 2, rigs
-    assert {x[0] for x in rigs} <= {rig["zenoh_port"], rig["zenoh_port"] + 10}
+    assert {x[0] for x in rigs} == {rig["zenoh_port"], rig["zenoh_port"] + SLOT_PORTS}
 
 
 def test_hil_test_runs_the_shipped_failsafe_scenarios_and_writes_valid_junit(tmp_path):
