@@ -395,7 +395,7 @@ def test_a_hang_is_judged_only_on_topics_subscribed(bridge):
     b._last_seen.update({"controller/command": now - 30.0, "plant/nav": now - 0.01})
     b._check_hangs(now)
     assert b.counters.get("events.node_hung", 0) == 0  # neither is subscribed
-    b._watched |= {"controller/command", "plant/nav"}
+    b._demand_subs.update(command=None, nav=None)  # as if subscribed (none to undeclare)
     b._check_hangs(now)
     assert b.counters["events.node_hung"] == 1 and "controller" in b._hung
 

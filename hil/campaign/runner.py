@@ -66,6 +66,7 @@ def run_file(path: Path, out_dir: Path, overrides: dict[str, Any] | None = None,
              slot: int | None = None) -> CaseResult:
     """Run one scenario file and check it; never raises for the file's own problems.
     ``slot`` k (``hil test -j``): a launch run of its own, on :func:`slot_overrides`."""
+    from hil.scenario.files import merge_overrides
     from hil.scenario.loader import ScenarioError, load_scenario
 
     res = CaseResult(path, path.stem)
@@ -73,7 +74,8 @@ def run_file(path: Path, out_dir: Path, overrides: dict[str, Any] | None = None,
     try:
         scn = load_scenario(path, overrides)
         if slot is not None and scn.mode == "launch":
-            scn = load_scenario(path, _merged(overrides or {}, slot_overrides(scn.rig, slot)))
+            scn = load_scenario(path, merge_overrides(overrides or {},
+                                                      slot_overrides(scn.rig, slot)))
     except CampaignError as e:
         res.error = str(e)
         return res
@@ -109,14 +111,6 @@ def slot_overrides(rig: Any, slot: int) -> dict[str, Any]:
         raise CampaignError(f"hil test -j: slot {slot} would listen on Zenoh port {port}")
     return {"rig": {"zenoh_port": port, "can": {"channel": unique_udp_channel(slot),
                                                 "port": bus.port + slot}}}
-
-
-def _merged(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
-            else v
-    return out
 
 
 def run_scenario(scn: Any, run_dir: Path, res: CaseResult, t0: float) -> CaseResult:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -148,6 +147,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     from hil.results.metrics import table1_row
     from hil.results.rundir import make_run_dir
     from hil.rig.supervisor import launch
+    from hil.rig.view_defaults import max_rate_ok
     from hil.scenario.loader import load_scenario
 
     over = _rig_overrides(args)
@@ -162,7 +162,7 @@ def _cmd_launch(args: argparse.Namespace) -> int:
     if args.view_max_rate is not None:
         if args.view is None:
             raise ValueError("--view-max-rate needs --view")
-        if not (math.isfinite(args.view_max_rate) and args.view_max_rate >= 0):
+        if not max_rate_ok(args.view_max_rate):
             raise ValueError(f"--view-max-rate must be >= 0 (0: every message), got "
                              f"{args.view_max_rate}")
     scn = load_scenario(args.scenario, over)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 from dataclasses import replace
@@ -32,6 +31,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     from hil.cli.common import UserError, _rig_overrides, with_credentials
     from hil.rig.view import ViewBridge, ViewError, loopback
+    from hil.rig.view_defaults import max_rate_ok
     from hil.runtime import install_stop_handlers
     from hil.scenario.loader import load_scenario
     from hil.transport.auth import key_from_env
@@ -39,7 +39,7 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UserError(f"--port must be in [0, 65535], got {args.port}")
-    if not (math.isfinite(args.max_rate) and args.max_rate >= 0):
+    if not max_rate_ok(args.max_rate):
         raise UserError(f"--max-rate must be >= 0 (0: every message), got {args.max_rate}")
     scn = load_scenario(args.scenario, _rig_overrides(args))
     rig = scn.rig

@@ -74,7 +74,7 @@ from hil.rig.node import SUPERVISOR_ENV, SUPERVISOR_POLL
 from hil.rig.plant import LOCKSTEP_TIMEOUT
 from hil.rig.recorder import CAN_SCHEMA, CAN_TOPIC, CanRecords, message_schema, to_json
 from hil.rig.supervisor import HANG_PERIODS, HANG_RULES
-from hil.rig.view_defaults import DEFAULT_PORT, MAX_RATE
+from hil.rig.view_defaults import DEFAULT_PORT, MAX_RATE, max_rate_ok
 from hil.transport.auth import REPLAY_WINDOW, ReplayGuard, Signer
 from hil.transport.messages import TopicDecoder, json_safe
 from hil.transport.session import undeclare_all
@@ -201,11 +201,11 @@ class _Throttle:
 class _Route:
     """What the worker needs of one registry topic, made once (not per message)."""
 
-    __slots__ = ("topic", "key", "label", "message", "thin", "stamped", "handler", "sent",
-                 "decimated", "foreign", "foreign_label")
+    __slots__ = ("key", "label", "message", "thin", "stamped", "handler", "sent", "decimated",
+                 "foreign", "foreign_label")
 
     def __init__(self, bridge: "ViewBridge", t: Any) -> None:
-        self.topic, self.message = t, t.message
+        self.message = t.message
         self.key = t.key(bridge.vehicle)
         self.label = f"{t.node}/{t.name}"
         self.thin = t.name in THINNED and bridge.max_rate > 0
@@ -251,7 +251,7 @@ class ViewBridge:
         self.backlog = int(backlog)
         self.lockstep = self.rig.clock == "lockstep"
         self.stop = threading.Event()
-        if not (math.isfinite(max_rate) and max_rate >= 0):
+        if not max_rate_ok(max_rate):
             raise ViewError(f"max_rate must be a number >= 0 (0: every message), got "
                             f"{max_rate!r}")
         self.max_rate = float(max_rate)
@@ -310,7 +310,6 @@ class ViewBridge:
         self._demand_subs: dict[str, Any] = {}
         self._demand = {t.name: t for t in TOPICS if t.name in ON_DEMAND}
         self._demand_dirty = False
-        self._watched = {f"{t.node}/{t.name}" for t in TOPICS if t.name not in ON_DEMAND}
         self._outbox_handler: _OutboxCounter | None = None
 
     # -- counters ----------------------------------------------------------------------------
@@ -470,11 +469,9 @@ class ViewBridge:
                     self._stale = False
                 self._demand_subs[name] = self.node.session.declare_subscriber(
                     t.key(self.vehicle), self._on_sample)
-                self._watched.add(label)
                 self.count("subscriptions.declared")
             elif name not in want and sub is not None:
                 undeclare_all([self._demand_subs.pop(name)])
-                self._watched.discard(label)
                 self._last_seen.pop(label, None)
         with self._lock:
             self.stats["subscriptions.on_demand"] = float(len(self._demand_subs))
@@ -826,6 +823,11 @@ class ViewBridge:
             limit += LOCKSTEP_TIMEOUT
         return limit
 
+    def _watched(self, label: str) -> bool:
+        """Whether the bridge is subscribed to ``label`` (``node/name``) now."""
+        name = label.rsplit("/", 1)[-1]
+        return name not in ON_DEMAND or name in self._demand_subs
+
     def _check_hangs(self, now: float) -> None:
         """The launcher's hang rule, as an observer sees it: a node's output silent for 10 of
         its periods while its input still flows (hil.rig.supervisor.HANG_RULES)."""
@@ -835,7 +837,7 @@ class ViewBridge:
             last = self._last_seen.get(out_t)
             if last is None or not self._alive.get(name, False):
                 continue
-            if out_t not in self._watched or (in_t is not None and in_t not in self._watched):
+            if not self._watched(out_t) or (in_t is not None and not self._watched(in_t)):
                 continue  # (not subscribed: nobody watches /log)
             silent = now - last
             fed = in_t is None or (in_t in self._last_seen and
